@@ -1,0 +1,19 @@
+"""Object-Centric Instruction augmentation (OCI) for LeRobot.
+
+Importing this package registers the `oci` policy type and its processor steps with LeRobot; the
+`lerobot_policy_oci` module LeRobot auto-imports does exactly that.
+"""
+
+from lerobot_oci.configuration_oci import OCIConfig
+from lerobot_oci.instruction import AugmentedInstruction, GroundedObject, InstructionFormatError
+from lerobot_oci.modeling_oci import OCIPolicy
+from lerobot_oci.processor_oci import make_oci_pre_post_processors
+
+__all__ = [
+    "AugmentedInstruction",
+    "GroundedObject",
+    "InstructionFormatError",
+    "OCIConfig",
+    "OCIPolicy",
+    "make_oci_pre_post_processors",
+]

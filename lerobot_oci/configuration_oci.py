@@ -1,0 +1,138 @@
+"""`OCIConfig`: the OCI policy's settings, registered with LeRobot as policy type `oci`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+from lerobot_oci.encoders import EMBEDDED_IMAGE_WEIGHTS, EMBEDDED_TEXT_ENCODER
+from lerobot_oci.mllm.base import MLLMConfig
+
+
+@PreTrainedConfig.register_subclass("oci")
+@dataclass
+class OCIConfig(PreTrainedConfig):
+    """Configuration of the Object-Centric Instruction augmentation policy.
+
+    Inputs are the camera images (`observation.images.*`, one shared encoder), the proprioception
+    (`observation.state`, optional) and the task string, which the preprocessor augments through the
+    MLLM backend and tokenises. The output is `action`, regressed in normalised units.
+
+    The defaults load only weights that PyPI packages ship (ImageNet EfficientNet-Lite0 and
+    all-MiniLM-L6-v2), so `--policy.type=oci` trains offline. Set `text_encoder=google-t5/t5-small` (or a
+    local folder) for the paper's T5-small.
+
+    Args:
+        chunk_size: actions predicted per call (1 = the paper's single-step head).
+        n_action_steps: actions of a chunk executed before the policy is queried again.
+        image_encoder: `efficientnet_lite0` (RT-1's family), `resnet18` (torchvision) or `timm:<name>`.
+        image_encoder_weights: `embedded` (PyPI-shipped ImageNet EfficientNet-Lite0), a weights file, a
+            folder with `model.safetensors`, a Hub repo id, or None for random initialisation.
+        freeze_image_encoder: keep the pre-trained trunk fixed (False fine-tunes it at
+            `optimizer_lr_backbone`).
+        image_token_grid: each view's feature map is pooled to grid x grid tokens.
+        text_encoder: `embedded:all-MiniLM-L6-v2`, a Hub id or a local transformers folder; T5 models use
+            their encoder only. The same reference names the tokenizer.
+        tokenizer_max_length: token budget of the (augmented) instruction.
+        dim_model: width D' of every token of the multimodal sequence M.
+        attention_rates: one down-sampling rate r_i per head of the multi-scale cross-attention.
+        n_readout_tokens: learned queries that read M for the action head (an MLP needs a fixed-size input).
+        head_hidden_dim: width of the 3-layer ReLU MLP action head.
+        use_feature_reuse: inject the MLLM embedding through the Feature Reuse Mechanism. Off, the policy
+            has no MLLM embedding path at all.
+        mllm_embedding_dim: width D of the MLLM embedding (used only with feature reuse).
+        augment_instruction: rewrite the task with the MLLM backend; off gives the paper's plain baseline.
+        use_absolute_position / use_relative_position: keep the boxes / the direction sentences in the
+            augmented text (the paper's ablations).
+        mllm: which backend augments the instruction (`--policy.mllm.backend=...`).
+    """
+
+    n_obs_steps: int = 1
+    chunk_size: int = 1
+    n_action_steps: int = 1
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    image_encoder: str = "efficientnet_lite0"
+    image_encoder_weights: str | None = EMBEDDED_IMAGE_WEIGHTS
+    freeze_image_encoder: bool = True
+    image_token_grid: int = 4
+
+    text_encoder: str = EMBEDDED_TEXT_ENCODER
+    tokenizer_max_length: int = 96
+
+    dim_model: int = 256
+    attention_rates: tuple[int, ...] = (1, 1, 2, 2, 4, 4, 8, 8)
+    n_readout_tokens: int = 4
+    head_hidden_dim: int = 512
+    dropout: float = 0.1
+
+    use_feature_reuse: bool = False
+    mllm_embedding_dim: int = 256
+    augment_instruction: bool = False
+    use_absolute_position: bool = True
+    use_relative_position: bool = True
+    mllm: MLLMConfig = field(default_factory=MLLMConfig)
+
+    loss: str = "mse"
+
+    optimizer_lr: float = 1e-4
+    optimizer_weight_decay: float = 1e-4
+    optimizer_lr_backbone: float = 1e-5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.attention_rates = tuple(self.attention_rates)
+        if self.n_obs_steps != 1:
+            raise ValueError(f"OCI reads the current observation only; got n_obs_steps={self.n_obs_steps}")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) must be between 1 and chunk_size ({self.chunk_size})"
+            )
+        if self.dim_model % len(self.attention_rates):
+            raise ValueError(
+                f"dim_model ({self.dim_model}) must be divisible by the number of attention heads "
+                f"(len(attention_rates) = {len(self.attention_rates)})"
+            )
+        if self.loss not in ("mse", "l1"):
+            raise ValueError(f"loss must be 'mse' or 'l1', got {self.loss!r}")
+        if self.augment_instruction and self.mllm.backend == "none":
+            raise ValueError(
+                "augment_instruction=true needs an MLLM backend, but --policy.mllm.backend is 'none' "
+                "(it passes the plain instruction through); choose a backend or set augment_instruction=false"
+            )
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        if not self.image_features:
+            raise ValueError("OCI needs at least one camera among the inputs (observation.images.*)")
+        if self.action_feature is None:
+            raise ValueError("OCI needs an 'action' output feature")
+        shapes = {tuple(ft.shape) for ft in self.image_features.values()}
+        if len(shapes) != 1:
+            raise ValueError(f"all camera views must share one image shape; got {sorted(shapes)}")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,129 @@
+"""The Feature Reuse Mechanism (paper, "Feature Reuse Method"): LN-MLP and multi-scale cross-attention.
+
+The paper's prose says M gives the queries and the MLLM embedding the values, but its equations take
+the query from the embedding and keys and values from M:
+
+    E' = LN-MLP(E_mllm)                      (D -> D')
+    Q_i = E' W_i^Q,  K_i = MSC(M, r_i) W_i^K,  V_i = MSC(M, r_i) W_i^V,  V_i = V_i + P(V_i)
+    h_i = Softmax(Q_i K_i^T / sqrt(d_h)) V_i
+
+We follow the equations: the MLLM's episode-level knowledge asks the current observation-instruction
+tokens what matters now. MSC(M, r) merges each run of r neighbouring tokens with an MLP, so heads with
+larger r see a coarser summary and heads with r = 1 keep token-level detail; P is a depth-wise
+convolution along the token axis. The softmax closes before V (the printed equation has a typo).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+
+class LayerNormMLP(nn.Module):
+    """LayerNorm then a two-layer MLP: the non-linear map of the MLLM embedding into the policy width."""
+
+    def __init__(self, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.LayerNorm(in_dim), nn.Linear(in_dim, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim)
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class TokenDownsampler(nn.Module):
+    """MSC(M, r): an MLP over each run of `rate` tokens, so a sequence of N tokens becomes ceil(N / r)."""
+
+    def __init__(self, dim: int, rate: int) -> None:
+        super().__init__()
+        self.rate = rate
+        self.merge = nn.Sequential(nn.Linear(rate * dim, dim), nn.LayerNorm(dim))
+
+    def forward(self, tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, N, D), (B, N) bool -> (B, ceil(N/r), D) and which merged tokens hold any valid one."""
+        b, n, d = tokens.shape
+        pad = (-n) % self.rate
+        tokens = F.pad(tokens * valid.unsqueeze(-1), (0, 0, 0, pad))
+        valid = F.pad(valid, (0, pad), value=False)
+        merged = self.merge(tokens.reshape(b, (n + pad) // self.rate, self.rate * d))
+        return merged, valid.reshape(b, -1, self.rate).any(-1)
+
+
+class MultiScaleCrossAttention(nn.Module):
+    """Cross-attention whose heads read the memory at their own down-sampling rate.
+
+    Heads sharing a rate share one MSC aggregation; each head group has its own K/V projections and a
+    depth-wise convolution P added to V (V = V + P(V)).
+    """
+
+    def __init__(self, dim: int, rates: tuple[int, ...], dropout: float = 0.0, conv_kernel: int = 3) -> None:
+        super().__init__()
+        if dim % len(rates):
+            raise ValueError(f"dim_model {dim} is not divisible by the {len(rates)} attention heads")
+        if any(r < 1 for r in rates):
+            raise ValueError(f"down-sampling rates must be >= 1, got {rates}")
+        self.head_dim = dim // len(rates)
+        self.rate_groups = sorted({r: rates.count(r) for r in rates}.items())
+        self.q_proj = nn.Linear(dim, dim)
+        self.downsample = nn.ModuleList(TokenDownsampler(dim, r) for r, _ in self.rate_groups)
+        self.kv_proj = nn.ModuleList(nn.Linear(dim, 2 * h * self.head_dim) for _, h in self.rate_groups)
+        self.value_conv = nn.ModuleList(
+            nn.Conv1d(h * self.head_dim, h * self.head_dim, conv_kernel, padding=conv_kernel // 2, groups=h * self.head_dim)
+            for _, h in self.rate_groups
+        )
+        self.out_proj = nn.Linear(dim, dim)
+        self.dropout = dropout
+
+    def forward(self, query: Tensor, memory: Tensor, memory_valid: Tensor) -> Tensor:
+        """query (B, Nq, D), memory (B, N, D), memory_valid (B, N) bool -> (B, Nq, D)."""
+        b, nq, _ = query.shape
+        q = self.q_proj(query).view(b, nq, -1, self.head_dim).transpose(1, 2)  # (B, H, Nq, dh)
+        outputs, head = [], 0
+        for (_, n_heads), down, kv_proj, conv in zip(
+            self.rate_groups, self.downsample, self.kv_proj, self.value_conv, strict=True
+        ):
+            tokens, valid = down(memory, memory_valid)
+            k, v = kv_proj(tokens).chunk(2, dim=-1)  # (B, Nr, h * dh)
+            v = v * valid.unsqueeze(-1)
+            v = v + conv(v.transpose(1, 2)).transpose(1, 2)
+            split = (b, -1, n_heads, self.head_dim)
+            k, v = k.view(split).transpose(1, 2), v.view(split).transpose(1, 2)
+            mask = valid[:, None, None, :]
+            outputs.append(
+                F.scaled_dot_product_attention(
+                    q[:, head : head + n_heads], k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+                )
+            )
+            head += n_heads
+        return self.out_proj(torch.cat(outputs, dim=1).transpose(1, 2).reshape(b, nq, -1))
+
+
+class CrossAttentionBlock(nn.Module):
+    """Pre-norm residual block: multi-scale cross-attention from queries to memory, then a feed-forward."""
+
+    def __init__(self, dim: int, rates: tuple[int, ...], dropout: float) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_m = nn.LayerNorm(dim)
+        self.attention = MultiScaleCrossAttention(dim, rates, dropout)
+        self.norm_ff = nn.LayerNorm(dim)
+        self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
+
+    def forward(self, query: Tensor, memory: Tensor, memory_valid: Tensor) -> Tensor:
+        x = query + self.attention(self.norm_q(query), self.norm_m(memory), memory_valid)
+        return x + self.ff(self.norm_ff(x))
+
+
+class FeatureReuse(nn.Module):
+    """E' = LN-MLP(E_mllm), then E' queries the multimodal tokens M through multi-scale cross-attention."""
+
+    def __init__(self, mllm_dim: int, dim: int, rates: tuple[int, ...], dropout: float) -> None:
+        super().__init__()
+        self.ln_mlp = LayerNormMLP(mllm_dim, dim)
+        self.block = CrossAttentionBlock(dim, rates, dropout)
+
+    def forward(self, mllm_embedding: Tensor, tokens: Tensor, tokens_valid: Tensor) -> Tensor:
+        """(B, Ne, D) embedding tokens, (B, N, D') M -> (B, Ne, D')."""
+        return self.block(self.ln_mlp(mllm_embedding), tokens, tokens_valid)

@@ -1,0 +1,154 @@
+"""The object-centric instruction as data and as text (paper: "Representation of Position").
+
+An `AugmentedInstruction` keeps the user's words, the referred objects with their normalised boxes and
+their direction relative to the robot, and the MLLM embedding the Feature Reuse Mechanism consumes.
+`to_text` writes the paper's form, e.g.
+
+    Pick up the polar bear [0.396, 0.682, 0.516, 0.786] to the blue box [0.641, 0.302, 1.000, 0.646].
+    The polar bear is on the bottom of the robotic arm [0.052, 0.000, 0.552, 0.342]. ...
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DIRECTIONS = (
+    "right",
+    "upper-right",
+    "top",
+    "upper-left",
+    "left",
+    "bottom-left",
+    "bottom",
+    "bottom-right",
+)
+"""The paper's eight directions, ordered counter-clockwise from "right" in 45-degree sectors."""
+
+ROBOT_NAME = "robotic arm"
+
+Box = tuple[float, float, float, float]
+
+
+class InstructionFormatError(ValueError):
+    """An instruction, box or direction that does not follow the OCI format."""
+
+
+def validate_box(box: tuple[float, ...] | list[float]) -> Box:
+    """Return `box` as a float 4-tuple, or raise if it is not a normalised `[xmin, ymin, xmax, ymax]`."""
+    values = tuple(float(v) for v in box)
+    if len(values) != 4:
+        raise InstructionFormatError(f"a box has 4 numbers [xmin, ymin, xmax, ymax], got {list(box)}")
+    if not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in values):
+        raise InstructionFormatError(f"box coordinates must lie in [0, 1], got {list(values)}")
+    xmin, ymin, xmax, ymax = values
+    if xmin > xmax or ymin > ymax:
+        raise InstructionFormatError(f"box is inverted (min > max): {list(values)}")
+    return values  # type: ignore[return-value]
+
+
+def format_box(box: Box) -> str:
+    """The paper's box text: three decimals, e.g. `[0.396, 0.682, 0.516, 0.786]`."""
+    return "[" + ", ".join(f"{v:.3f}" for v in box) + "]"
+
+
+def box_center(box: Box) -> tuple[float, float]:
+    return (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
+
+
+def relative_direction(box: Box, robot_box: Box) -> str:
+    """Direction of `box`'s centre seen from the centre of `robot_box`, in image coordinates (y down).
+
+    Each direction owns a 45-degree sector centred on its axis; a centre on a sector boundary goes to the
+    counter-clockwise neighbour (22.5 degrees is "upper-right", not "right"). A centre that coincides
+    with the robot's has no direction of its own and counts as "bottom", the side the arm reaches to.
+    """
+    cx, cy = box_center(box)
+    rx, ry = box_center(robot_box)
+    dx, dy = cx - rx, ry - cy  # dy > 0 means above the robot: image y grows downwards
+    if abs(dx) < 1e-9 and abs(dy) < 1e-9:
+        return "bottom"
+    angle = math.degrees(math.atan2(dy, dx)) % 360.0
+    return DIRECTIONS[int(math.floor((angle + 22.5) / 45.0)) % 8]
+
+
+@dataclass(frozen=True)
+class GroundedObject:
+    """One referred object: its name as the instruction says it, its box and its direction to the robot."""
+
+    name: str
+    box: Box
+    direction: str
+
+    def __post_init__(self) -> None:
+        if not self.name.strip():
+            raise InstructionFormatError("a grounded object needs a non-empty name")
+        object.__setattr__(self, "box", validate_box(self.box))
+        if self.direction not in DIRECTIONS:
+            raise InstructionFormatError(
+                f"unknown direction {self.direction!r}; expected one of {', '.join(DIRECTIONS)}"
+            )
+
+
+@dataclass
+class AugmentedInstruction:
+    """The user's instruction with its referred objects grounded, and the MLLM's embedding (or None)."""
+
+    instruction: str
+    objects: list[GroundedObject] = field(default_factory=list)
+    robot_box: Box | None = None
+    embedding: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if not self.instruction.strip():
+            raise InstructionFormatError("the instruction is empty")
+        if self.robot_box is not None:
+            self.robot_box = validate_box(self.robot_box)
+        if self.objects and self.robot_box is None:
+            raise InstructionFormatError("grounded objects need the robot's box for their directions")
+
+    @classmethod
+    def plain(cls, instruction: str) -> AugmentedInstruction:
+        """The instruction left as the user wrote it (no objects, no embedding)."""
+        return cls(instruction=instruction)
+
+    @classmethod
+    def from_boxes(
+        cls,
+        instruction: str,
+        boxes: dict[str, Box],
+        robot_box: Box,
+        embedding: np.ndarray | None = None,
+    ) -> AugmentedInstruction:
+        """Ground the named objects, deriving each direction from its box and the robot's box."""
+        objects = [
+            GroundedObject(name, box, relative_direction(validate_box(box), validate_box(robot_box)))
+            for name, box in boxes.items()
+        ]
+        return cls(instruction, objects, robot_box, embedding)
+
+    def to_text(self, use_absolute_position: bool = True, use_relative_position: bool = True) -> str:
+        """Write the paper's augmented instruction; the flags drop the boxes or the direction sentences.
+
+        Each object's box goes right after the first mention of its name in the user's words; an object
+        the instruction does not name verbatim is described in a sentence of its own.
+        """
+        text = self.instruction.strip()
+        sentences: list[str] = []
+        for obj in self.objects:
+            match = re.search(re.escape(obj.name), text, flags=re.IGNORECASE) if use_absolute_position else None
+            if match:
+                text = f"{text[: match.end()]} {format_box(obj.box)}{text[match.end() :]}"
+            elif use_absolute_position and not use_relative_position:
+                sentences.append(f"The {obj.name} is at {format_box(obj.box)}.")
+        if use_relative_position and self.objects:
+            robot = ROBOT_NAME + (f" {format_box(self.robot_box)}" if use_absolute_position else "")
+            sentences += [f"The {obj.name} is on the {obj.direction} of the {robot}." for obj in self.objects]
+        if not sentences:
+            return text
+        if text[-1] not in ".!?":
+            text += "."
+        return " ".join([text, *sentences])

@@ -1,0 +1,21 @@
+"""The `none` backend: the plain instruction, as the paper's baseline policy sees it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_oci.instruction import AugmentedInstruction
+from lerobot_oci.mllm.base import MLLMBackend
+
+
+class PlainInstructionBackend(MLLMBackend):
+    """Passes the instruction through; a policy using it needs no MLLM at run time."""
+
+    name = "none"
+
+    @property
+    def embedding_dim(self) -> None:
+        return None
+
+    def augment(self, images: dict[str, np.ndarray], instruction: str) -> AugmentedInstruction:
+        return AugmentedInstruction.plain(instruction)

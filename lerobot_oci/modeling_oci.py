@@ -1,0 +1,196 @@
+"""`OCIPolicy`: image tokens + augmented-instruction features + proprioception, feature reuse, MLP head.
+
+The network (paper, "Overview of the Framework" and "Feature Reuse Mechanism"):
+
+    M   = concat(image tokens of every view, text tokens, state token)        (B, N, D')
+    R   = CrossAttention(learned readout queries -> M)                       (B, n_readout, D')
+    F   = FeatureReuse(E_mllm, M), mean over its tokens     [use_feature_reuse] (B, D')
+    a   = MLP3_ReLU(concat(R, F, state token))                               (B, chunk * action_dim)
+
+The network sees tensors only: the MLLM embedding arrives in the batch as `observation.mllm_embedding`
+(put there by the preprocessor), so the policy knows no MLLM backend and no environment.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_oci.configuration_oci import OCIConfig
+from lerobot_oci.encoders import ImageEncoder, TextEncoder
+from lerobot_oci.feature_reuse import CrossAttentionBlock, FeatureReuse
+
+OBS_MLLM_EMBEDDING = "observation.mllm_embedding"
+ACTION_IS_PAD = "action_is_pad"
+
+
+def _mlp_head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """The paper's policy head: three linear layers with ReLU between them."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+    )
+
+
+class OCIPolicy(PreTrainedPolicy):
+    """Object-Centric Instruction augmentation policy (Wen et al.)."""
+
+    config_class = OCIConfig
+    name = "oci"
+
+    def __init__(self, config: OCIConfig, **kwargs) -> None:
+        if not isinstance(config, OCIConfig):
+            raise ValueError(
+                f"this checkpoint holds a '{getattr(config, 'type', type(config).__name__)}' policy, not an "
+                "'oci' one; load it with its own policy class (lerobot.policies.get_policy_class)"
+            )
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.camera_keys = sorted(config.image_features)
+        dim = config.dim_model
+
+        self.image_encoder = ImageEncoder(
+            config.image_encoder,
+            config.image_encoder_weights,
+            dim,
+            config.image_token_grid,
+            config.freeze_image_encoder,
+        )
+        self.text_encoder = TextEncoder(config.text_encoder, dim)
+        n_image_tokens = config.image_token_grid**2
+        self.image_pos_embed = nn.Parameter(torch.zeros(1, n_image_tokens, dim))
+        self.view_embed = nn.Parameter(torch.zeros(len(self.camera_keys), 1, dim))
+        self.text_type_embed = nn.Parameter(torch.zeros(1, 1, dim))
+        state = config.robot_state_feature
+        self.state_dim = state.shape[0] if state is not None else 0
+        self.state_proj = nn.Linear(self.state_dim, dim) if self.state_dim else None
+        for p in (self.image_pos_embed, self.view_embed, self.text_type_embed):
+            nn.init.trunc_normal_(p, std=0.02)
+
+        self.readout_queries = nn.Parameter(torch.randn(1, config.n_readout_tokens, dim) * 0.02)
+        self.readout = CrossAttentionBlock(dim, config.attention_rates, config.dropout)
+        self.feature_reuse = (
+            FeatureReuse(config.mllm_embedding_dim, dim, config.attention_rates, config.dropout)
+            if config.use_feature_reuse
+            else None
+        )
+        n_tokens_in = config.n_readout_tokens + int(config.use_feature_reuse) + int(self.state_dim > 0)
+        self.action_dim = config.action_feature.shape[0]
+        self.head = _mlp_head(n_tokens_in * dim, config.head_hidden_dim, config.chunk_size * self.action_dim)
+        self.reset()
+
+    # ----------------------------------------------------------------------------------- LeRobot API
+
+    def get_optim_params(self) -> list[dict]:
+        backbone = [p for p in self.image_encoder.backbone.parameters() if p.requires_grad]
+        backbone_ids = {id(p) for p in backbone}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in backbone_ids]
+        groups = [{"params": rest}]
+        if backbone:
+            groups.append({"params": backbone, "lr": self.config.optimizer_lr_backbone})
+        return groups
+
+    def reset(self) -> None:
+        """Start a new episode: empty the action queue and the per-episode text-feature cache."""
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self.text_encoder.clear_cache()
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, chunk_size, action_dim) normalised actions."""
+        self.eval()
+        return self._predict(batch)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The next action; a new chunk is predicted once the previous one's first n_action_steps ran."""
+        self.eval()
+        if not self._action_queue:
+            chunk = self._predict(batch)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Regression loss on normalised actions (padded steps of a chunk excluded)."""
+        if ACTION not in batch:
+            raise ValueError("the training batch has no 'action'")
+        prediction = self._predict(batch)
+        target = batch[ACTION]
+        if target.ndim == 2:
+            target = target.unsqueeze(1)
+        if target.shape != prediction.shape:
+            raise ValueError(
+                f"action target shape {tuple(target.shape)} does not match the prediction "
+                f"{tuple(prediction.shape)} (chunk_size={self.config.chunk_size}, action_dim={self.action_dim})"
+            )
+        error = F.mse_loss(prediction, target, reduction="none") if self.config.loss == "mse" else (
+            F.l1_loss(prediction, target, reduction="none")
+        )
+        keep = torch.ones(error.shape[:2], dtype=torch.bool, device=error.device)
+        if ACTION_IS_PAD in batch:
+            keep = ~batch[ACTION_IS_PAD].reshape(keep.shape)
+        loss = (error.mean(-1) * keep).sum() / keep.sum().clamp(min=1)
+        return loss, {"loss": loss.item()}
+
+    # ------------------------------------------------------------------------------------- network
+
+    def _check_batch(self, batch: dict[str, Tensor]) -> None:
+        missing = [key for key in (*self.camera_keys, OBS_LANGUAGE_TOKENS) if key not in batch]
+        if missing:
+            hint = (
+                " (the task string is tokenised by the OCI preprocessor: run batches through it)"
+                if OBS_LANGUAGE_TOKENS in missing
+                else ""
+            )
+            raise ValueError(
+                f"the batch is missing {missing}; this policy was configured with cameras "
+                f"{self.camera_keys}{hint}"
+            )
+        if self.state_dim:
+            if OBS_STATE not in batch:
+                raise ValueError(f"the batch has no '{OBS_STATE}' (expected {self.state_dim} values)")
+            if batch[OBS_STATE].shape[-1] != self.state_dim:
+                raise ValueError(
+                    f"'{OBS_STATE}' has {batch[OBS_STATE].shape[-1]} values per step, the policy was built "
+                    f"for {self.state_dim}"
+                )
+        if self.feature_reuse is not None and OBS_MLLM_EMBEDDING not in batch:
+            raise ValueError(
+                f"use_feature_reuse=true needs '{OBS_MLLM_EMBEDDING}' in the batch (the preprocessor's MLLM "
+                "step adds it); use a backend with embeddings or set use_feature_reuse=false"
+            )
+
+    def _tokens(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The multimodal sequence M, its validity mask and the state token."""
+        images = torch.stack([batch[key] for key in self.camera_keys], dim=1)  # (B, V, 3, H, W)
+        b, v = images.shape[:2]
+        image_tokens = self.image_encoder(images.flatten(0, 1)).unflatten(0, (b, v))
+        image_tokens = (image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)).flatten(1, 2)
+        text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
+        text_tokens = self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed
+        parts, valid = [image_tokens, text_tokens], [torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=text_mask.device), text_mask]
+        state_token = None
+        if self.state_proj is not None:
+            state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
+            parts.append(state_token)
+            valid.append(valid[0][:, :1])
+        return torch.cat(parts, dim=1), torch.cat(valid, dim=1), state_token
+
+    def _predict(self, batch: dict[str, Tensor]) -> Tensor:
+        self._check_batch(batch)
+        tokens, valid, state_token = self._tokens(batch)
+        b = tokens.shape[0]
+        features = [self.readout(self.readout_queries.expand(b, -1, -1), tokens, valid)]
+        if self.feature_reuse is not None:
+            embedding = batch[OBS_MLLM_EMBEDDING].to(tokens.dtype)
+            embedding = embedding.unsqueeze(1) if embedding.ndim == 2 else embedding
+            features.append(self.feature_reuse(embedding, tokens, valid).mean(1, keepdim=True))
+        if state_token is not None:
+            features.append(state_token)
+        actions = self.head(torch.cat(features, dim=1).flatten(1))
+        return actions.view(b, self.config.chunk_size, self.action_dim)

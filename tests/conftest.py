@@ -1,0 +1,143 @@
+"""Shared fixtures: tiny randomly-initialised encoders of the real architectures, saved the real way."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.utils.constants import ACTION, OBS_STATE
+from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+from transformers import BertConfig, BertModel, PreTrainedTokenizerFast, T5Config, T5EncoderModel
+
+from lerobot_oci import AugmentedInstruction
+
+CAMERAS = ("observation.images.left", "observation.images.right")
+STATE_DIM = 9
+ACTION_DIM = 9
+
+
+def _tokenizer_corpus() -> list[str]:
+    rng = random.Random(0)
+    words = "open the microwave slide cabinet door turn on light switch knob burner hinge robotic arm is of"
+    lines = [words]
+    for _ in range(300):
+        box = [round(rng.random(), 3) for _ in range(4)]
+        lines.append(f"Pick up the cube [{box[0]:.3f}, {box[1]:.3f}, {box[2]:.3f}, {box[3]:.3f}] left right top")
+    return lines
+
+
+def make_tokenizer(folder: Path) -> PreTrainedTokenizerFast:
+    """A small BPE tokenizer trained here, so digits and brackets become real tokens."""
+    tok = Tokenizer(models.BPE(unk_token="<unk>"))
+    tok.normalizer = normalizers.Lowercase()
+    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace(), pre_tokenizers.Digits(True)])
+    tok.decoder = decoders.BPEDecoder()
+    trainer = trainers.BpeTrainer(vocab_size=300, special_tokens=["<pad>", "</s>", "<unk>"])
+    tok.train_from_iterator(_tokenizer_corpus(), trainer)
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
+    fast.save_pretrained(folder)
+    return fast
+
+
+def save_tiny_t5(folder: Path) -> Path:
+    """A 2-layer T5 encoder (T5-small's architecture at toy width) plus tokenizer, as `save_pretrained` writes."""
+    tokenizer = make_tokenizer(folder)
+    config = T5Config(
+        vocab_size=len(tokenizer), d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4, pad_token_id=0,
+        decoder_start_token_id=0,
+    )
+    torch.manual_seed(0)
+    T5EncoderModel(config).save_pretrained(folder)
+    return folder
+
+
+def save_tiny_bert(folder: Path) -> Path:
+    """A 2-layer BERT (MiniLM's architecture at toy width) plus tokenizer."""
+    tokenizer = make_tokenizer(folder)
+    config = BertConfig(
+        vocab_size=len(tokenizer), hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
+        intermediate_size=64, max_position_embeddings=128,
+    )
+    torch.manual_seed(0)
+    BertModel(config).save_pretrained(folder)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_t5(tmp_path_factory) -> Path:
+    return save_tiny_t5(tmp_path_factory.mktemp("tiny_t5"))
+
+
+@pytest.fixture(scope="session")
+def tiny_bert(tmp_path_factory) -> Path:
+    return save_tiny_bert(tmp_path_factory.mktemp("tiny_bert"))
+
+
+def features(image_size: int = 32) -> tuple[dict[str, PolicyFeature], dict[str, PolicyFeature]]:
+    inputs = {key: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)) for key in CAMERAS}
+    inputs[OBS_STATE] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
+    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
+
+
+def tiny_config_kwargs(text_encoder: Path, image_size: int = 32) -> dict:
+    """An OCIConfig small enough for CPU tests, with real architectures and random image weights."""
+    inputs, outputs = features(image_size)
+    return dict(
+        input_features=inputs,
+        output_features=outputs,
+        device="cpu",
+        image_encoder="resnet18",
+        image_encoder_weights=None,
+        text_encoder=str(text_encoder),
+        tokenizer_max_length=48,
+        dim_model=32,
+        attention_rates=(1, 2, 4, 8),
+        head_hidden_dim=64,
+        image_token_grid=2,
+        dropout=0.0,
+    )
+
+
+def raw_batch(batch_size: int = 2, image_size: int = 32, seed: int = 0, tasks: list[str] | None = None) -> dict:
+    """An unprocessed batch as the dataloader gives it: images in [0, 1], state, action and task strings."""
+    g = torch.Generator().manual_seed(seed)
+    batch = {key: torch.rand(batch_size, 3, image_size, image_size, generator=g) for key in CAMERAS}
+    batch[OBS_STATE] = torch.randn(batch_size, STATE_DIM, generator=g)
+    batch[ACTION] = torch.randn(batch_size, ACTION_DIM, generator=g)
+    batch["task"] = tasks or [f"open the microwave {i}" for i in range(batch_size)]
+    return batch
+
+
+def box_instruction(box: tuple[float, float, float, float]) -> str:
+    """The augmented text for one cube at `box`, robot at the top of the image."""
+    return AugmentedInstruction.from_boxes("pick up the cube", {"cube": box}, (0.3, 0.0, 0.7, 0.3)).to_text()
+
+
+def make_lerobot_dataset(root: Path, n_episodes: int = 3, n_frames: int = 6, image_size: int = 32, seed: int = 0):
+    """A LeRobot v3 dataset with two camera views, 9-d state and action, and one task per episode."""
+    from lerobot.datasets import LeRobotDataset
+
+    image = {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+    vector = {"dtype": "float32", "shape": (STATE_DIM,), "names": [f"q{i}" for i in range(STATE_DIM)]}
+    dataset = LeRobotDataset.create(
+        repo_id="local/oci_tiny",
+        fps=10,
+        root=root,
+        features={CAMERAS[0]: image, CAMERAS[1]: image, OBS_STATE: vector, ACTION: dict(vector)},
+        use_videos=False,
+    )
+    g = torch.Generator().manual_seed(seed)
+    tasks = ["open the microwave", "turn on the light switch", "slide the cabinet door open"]
+    for episode in range(n_episodes):
+        for _ in range(n_frames):
+            frame = {key: (torch.rand(image_size, image_size, 3, generator=g) * 255).byte().numpy() for key in CAMERAS}
+            frame[OBS_STATE] = torch.randn(STATE_DIM, generator=g).numpy()
+            frame[ACTION] = torch.randn(ACTION_DIM, generator=g).numpy()
+            frame["task"] = tasks[episode % len(tasks)]
+            dataset.add_frame(frame)
+        dataset.save_episode()
+    dataset.finalize()
+    return dataset
