@@ -101,7 +101,13 @@ def _efficientnet_pytorch_to_timm(state: dict[str, Tensor], trunk: _TimmTrunk) -
         "_project_conv": "conv_pwl",
         "_bn2": "bn3",
     }
-    top = {"_conv_stem": "conv_stem", "_bn0": "bn1", "_conv_head": "conv_head", "_bn1": "bn2", "_fc": "classifier"}
+    top = {
+        "_conv_stem": "conv_stem",
+        "_bn0": "bn1",
+        "_conv_head": "conv_head",
+        "_bn1": "bn2",
+        "_fc": "classifier",
+    }
     converted = {}
     for key, value in state.items():
         block = re.fullmatch(r"_blocks\.(\d+)\.(\w+)\.(\w+)", key)
@@ -147,7 +153,9 @@ def load_image_weights(backbone: nn.Module, name: str, weights: str) -> None:
     usable = {k: v for k, v in state.items() if k in expected}
     missing = [k for k in expected if k not in usable and not k.endswith("num_batches_tracked")]
     if missing:
-        raise ValueError(f"image weights {weights!r} do not fit {name}: {len(missing)} missing keys, e.g. {missing[:3]}")
+        raise ValueError(
+            f"image weights {weights!r} do not fit {name}: {len(missing)} missing keys, e.g. {missing[:3]}"
+        )
     backbone.load_state_dict(usable, strict=False)
     logging.info("Loaded %s image weights from %s", name, weights)
 
@@ -222,7 +230,9 @@ class TextEncoder(nn.Module):
     @torch.no_grad()
     def _language_features(self, token_ids: Tensor, attention_mask: Tensor) -> Tensor:
         keys = [row.tobytes() for row in token_ids.cpu().numpy()]
-        unique = list({key: i for i, key in reversed(list(enumerate(keys))) if key not in self._cache}.values())
+        unique = list(
+            {key: i for i, key in reversed(list(enumerate(keys))) if key not in self._cache}.values()
+        )
         if unique:
             if len(self._cache) + len(unique) > self.max_cache_entries:
                 self._cache.clear()

@@ -16,7 +16,7 @@ convolution along the token axis. The softmax closes before V (the printed equat
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -70,7 +70,13 @@ class MultiScaleCrossAttention(nn.Module):
         self.downsample = nn.ModuleList(TokenDownsampler(dim, r) for r, _ in self.rate_groups)
         self.kv_proj = nn.ModuleList(nn.Linear(dim, 2 * h * self.head_dim) for _, h in self.rate_groups)
         self.value_conv = nn.ModuleList(
-            nn.Conv1d(h * self.head_dim, h * self.head_dim, conv_kernel, padding=conv_kernel // 2, groups=h * self.head_dim)
+            nn.Conv1d(
+                h * self.head_dim,
+                h * self.head_dim,
+                conv_kernel,
+                padding=conv_kernel // 2,
+                groups=h * self.head_dim,
+            )
             for _, h in self.rate_groups
         )
         self.out_proj = nn.Linear(dim, dim)
@@ -93,7 +99,11 @@ class MultiScaleCrossAttention(nn.Module):
             mask = valid[:, None, None, :]
             outputs.append(
                 F.scaled_dot_product_attention(
-                    q[:, head : head + n_heads], k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+                    q[:, head : head + n_heads],
+                    k,
+                    v,
+                    attn_mask=mask,
+                    dropout_p=self.dropout if self.training else 0.0,
                 )
             )
             head += n_heads
@@ -109,7 +119,9 @@ class CrossAttentionBlock(nn.Module):
         self.norm_m = nn.LayerNorm(dim)
         self.attention = MultiScaleCrossAttention(dim, rates, dropout)
         self.norm_ff = nn.LayerNorm(dim)
-        self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
+        self.ff = nn.Sequential(
+            nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim)
+        )
 
     def forward(self, query: Tensor, memory: Tensor, memory_valid: Tensor) -> Tensor:
         x = query + self.attention(self.norm_q(query), self.norm_m(memory), memory_valid)

@@ -59,16 +59,46 @@ def box_center(box: Box) -> tuple[float, float]:
     return (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
 
 
-def relative_direction(box: Box, robot_box: Box) -> str:
-    """Direction of `box`'s centre seen from the centre of `robot_box`, in image coordinates (y down).
+def _side(low: float, high: float, ref_low: float, ref_high: float) -> int:
+    """-1 if [low, high] lies wholly before [ref_low, ref_high], +1 if wholly after, 0 if they overlap."""
+    if high < ref_low:
+        return -1
+    if low > ref_high:
+        return 1
+    return 0
 
-    Each direction owns a 45-degree sector centred on its axis; a centre on a sector boundary goes to the
-    counter-clockwise neighbour (22.5 degrees is "upper-right", not "right"). A centre that coincides
-    with the robot's has no direction of its own and counts as "bottom", the side the arm reaches to.
+
+_BY_SIDES = {
+    (1, 0): "right",
+    (-1, 0): "left",
+    (0, -1): "top",
+    (0, 1): "bottom",
+    (1, -1): "upper-right",
+    (-1, -1): "upper-left",
+    (1, 1): "bottom-right",
+    (-1, 1): "bottom-left",
+}
+
+
+def relative_direction(box: Box, robot_box: Box) -> str:
+    """Direction of `box` seen from the robot, in image coordinates (y grows downwards).
+
+    As in the paper's example (a box right of the arm and reaching lower is "on the right"), each axis
+    compares extents: an object wholly right of the robot's box, with overlapping rows, is "right"; wholly
+    right and wholly below is "bottom-right". Boxes that touch count as overlapping. An object overlapping
+    the robot on both axes takes the 45-degree sector of its centre seen from the robot's centre (a
+    boundary goes to the counter-clockwise neighbour), and one whose centre is the robot's is "bottom",
+    the side the arm reaches to.
     """
+    sides = (
+        _side(box[0], box[2], robot_box[0], robot_box[2]),
+        _side(box[1], box[3], robot_box[1], robot_box[3]),
+    )
+    if sides != (0, 0):
+        return _BY_SIDES[sides]
     cx, cy = box_center(box)
     rx, ry = box_center(robot_box)
-    dx, dy = cx - rx, ry - cy  # dy > 0 means above the robot: image y grows downwards
+    dx, dy = cx - rx, ry - cy
     if abs(dx) < 1e-9 and abs(dy) < 1e-9:
         return "bottom"
     angle = math.degrees(math.atan2(dy, dx)) % 360.0
@@ -139,7 +169,9 @@ class AugmentedInstruction:
         text = self.instruction.strip()
         sentences: list[str] = []
         for obj in self.objects:
-            match = re.search(re.escape(obj.name), text, flags=re.IGNORECASE) if use_absolute_position else None
+            match = (
+                re.search(re.escape(obj.name), text, flags=re.IGNORECASE) if use_absolute_position else None
+            )
             if match:
                 text = f"{text[: match.end()]} {format_box(obj.box)}{text[match.end() :]}"
             elif use_absolute_position and not use_relative_position:

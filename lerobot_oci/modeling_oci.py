@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections import deque
 
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
@@ -128,8 +128,10 @@ class OCIPolicy(PreTrainedPolicy):
                 f"action target shape {tuple(target.shape)} does not match the prediction "
                 f"{tuple(prediction.shape)} (chunk_size={self.config.chunk_size}, action_dim={self.action_dim})"
             )
-        error = F.mse_loss(prediction, target, reduction="none") if self.config.loss == "mse" else (
-            F.l1_loss(prediction, target, reduction="none")
+        error = (
+            F.mse_loss(prediction, target, reduction="none")
+            if self.config.loss == "mse"
+            else (F.l1_loss(prediction, target, reduction="none"))
         )
         keep = torch.ones(error.shape[:2], dtype=torch.bool, device=error.device)
         if ACTION_IS_PAD in batch:
@@ -170,10 +172,15 @@ class OCIPolicy(PreTrainedPolicy):
         images = torch.stack([batch[key] for key in self.camera_keys], dim=1)  # (B, V, 3, H, W)
         b, v = images.shape[:2]
         image_tokens = self.image_encoder(images.flatten(0, 1)).unflatten(0, (b, v))
-        image_tokens = (image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)).flatten(1, 2)
+        image_tokens = (
+            image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)
+        ).flatten(1, 2)
         text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
         text_tokens = self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed
-        parts, valid = [image_tokens, text_tokens], [torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=text_mask.device), text_mask]
+        parts, valid = (
+            [image_tokens, text_tokens],
+            [torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=text_mask.device), text_mask],
+        )
         state_token = None
         if self.state_proj is not None:
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)

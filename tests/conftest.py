@@ -25,7 +25,9 @@ def _tokenizer_corpus() -> list[str]:
     lines = [words]
     for _ in range(300):
         box = [round(rng.random(), 3) for _ in range(4)]
-        lines.append(f"Pick up the cube [{box[0]:.3f}, {box[1]:.3f}, {box[2]:.3f}, {box[3]:.3f}] left right top")
+        lines.append(
+            f"Pick up the cube [{box[0]:.3f}, {box[1]:.3f}, {box[2]:.3f}, {box[3]:.3f}] left right top"
+        )
     return lines
 
 
@@ -37,7 +39,9 @@ def make_tokenizer(folder: Path) -> PreTrainedTokenizerFast:
     tok.decoder = decoders.BPEDecoder()
     trainer = trainers.BpeTrainer(vocab_size=300, special_tokens=["<pad>", "</s>", "<unk>"])
     tok.train_from_iterator(_tokenizer_corpus(), trainer)
-    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
+    fast = PreTrainedTokenizerFast(
+        tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>"
+    )
     fast.save_pretrained(folder)
     return fast
 
@@ -46,7 +50,13 @@ def save_tiny_t5(folder: Path) -> Path:
     """A 2-layer T5 encoder (T5-small's architecture at toy width) plus tokenizer, as `save_pretrained` writes."""
     tokenizer = make_tokenizer(folder)
     config = T5Config(
-        vocab_size=len(tokenizer), d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4, pad_token_id=0,
+        vocab_size=len(tokenizer),
+        d_model=32,
+        d_kv=8,
+        d_ff=64,
+        num_layers=2,
+        num_heads=4,
+        pad_token_id=0,
         decoder_start_token_id=0,
     )
     torch.manual_seed(0)
@@ -58,8 +68,12 @@ def save_tiny_bert(folder: Path) -> Path:
     """A 2-layer BERT (MiniLM's architecture at toy width) plus tokenizer."""
     tokenizer = make_tokenizer(folder)
     config = BertConfig(
-        vocab_size=len(tokenizer), hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
-        intermediate_size=64, max_position_embeddings=128,
+        vocab_size=len(tokenizer),
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        intermediate_size=64,
+        max_position_embeddings=128,
     )
     torch.manual_seed(0)
     BertModel(config).save_pretrained(folder)
@@ -101,7 +115,9 @@ def tiny_config_kwargs(text_encoder: Path, image_size: int = 32) -> dict:
     )
 
 
-def raw_batch(batch_size: int = 2, image_size: int = 32, seed: int = 0, tasks: list[str] | None = None) -> dict:
+def raw_batch(
+    batch_size: int = 2, image_size: int = 32, seed: int = 0, tasks: list[str] | None = None
+) -> dict:
     """An unprocessed batch as the dataloader gives it: images in [0, 1], state, action and task strings."""
     g = torch.Generator().manual_seed(seed)
     batch = {key: torch.rand(batch_size, 3, image_size, image_size, generator=g) for key in CAMERAS}
@@ -116,7 +132,9 @@ def box_instruction(box: tuple[float, float, float, float]) -> str:
     return AugmentedInstruction.from_boxes("pick up the cube", {"cube": box}, (0.3, 0.0, 0.7, 0.3)).to_text()
 
 
-def make_lerobot_dataset(root: Path, n_episodes: int = 3, n_frames: int = 6, image_size: int = 32, seed: int = 0):
+def make_lerobot_dataset(
+    root: Path, n_episodes: int = 3, n_frames: int = 6, image_size: int = 32, seed: int = 0
+):
     """A LeRobot v3 dataset with two camera views, 9-d state and action, and one task per episode."""
     from lerobot.datasets import LeRobotDataset
 
@@ -133,7 +151,10 @@ def make_lerobot_dataset(root: Path, n_episodes: int = 3, n_frames: int = 6, ima
     tasks = ["open the microwave", "turn on the light switch", "slide the cabinet door open"]
     for episode in range(n_episodes):
         for _ in range(n_frames):
-            frame = {key: (torch.rand(image_size, image_size, 3, generator=g) * 255).byte().numpy() for key in CAMERAS}
+            frame = {
+                key: (torch.rand(image_size, image_size, 3, generator=g) * 255).byte().numpy()
+                for key in CAMERAS
+            }
             frame[OBS_STATE] = torch.randn(STATE_DIM, generator=g).numpy()
             frame[ACTION] = torch.randn(ACTION_DIM, generator=g).numpy()
             frame["task"] = tasks[episode % len(tasks)]

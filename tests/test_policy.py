@@ -1,0 +1,157 @@
+"""OCIPolicy: checkpoints, the once-per-episode text features, feature reuse and clear errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import CAMERAS, features, raw_batch, tiny_config_kwargs
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
+from lerobot_oci.modeling_oci import OBS_MLLM_EMBEDDING
+
+STATS = {
+    "observation.state": {"mean": torch.full((9,), 0.5), "std": torch.full((9,), 2.0)},
+    "action": {"mean": torch.full((9,), -0.3), "std": torch.full((9,), 3.0)},
+}
+
+
+def _policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object, object]:
+    torch.manual_seed(0)
+    config = OCIConfig(**{**tiny_config_kwargs(tiny_t5), **overrides})
+    preprocessor, postprocessor = make_oci_pre_post_processors(config, STATS)
+    return OCIPolicy(config), preprocessor, postprocessor
+
+
+def _actions(policy, preprocessor, postprocessor, batch) -> torch.Tensor:
+    policy.reset()
+    return postprocessor(policy.select_action(preprocessor(dict(batch))))
+
+
+def test_checkpoint_round_trip_gives_the_same_actions(tiny_t5, tmp_path):
+    policy, preprocessor, postprocessor = _policy(tiny_t5, chunk_size=3, n_action_steps=2)
+    with torch.no_grad():  # move every weight away from its initial value, so a lost weight shows
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.01)
+    batch = raw_batch()
+    before = _actions(policy, preprocessor, postprocessor, batch)
+
+    policy.save_pretrained(tmp_path)
+    preprocessor.save_pretrained(tmp_path)
+    postprocessor.save_pretrained(tmp_path)
+    loaded = OCIPolicy.from_pretrained(tmp_path)
+    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path))
+    after = _actions(loaded, pre2, post2, batch)
+
+    assert loaded.config.chunk_size == 3 and loaded.config.attention_rates == (1, 2, 4, 8)
+    torch.testing.assert_close(after, before, rtol=0, atol=0)
+    # The unnormaliser really applies the saved stats: actions are not in normalised units.
+    normalised = loaded.select_action(pre2(dict(batch)))
+    torch.testing.assert_close(postprocessor(normalised), normalised * 3.0 - 0.3)
+
+
+def test_text_encoder_runs_once_per_episode(tiny_t5):
+    policy, preprocessor, _ = _policy(tiny_t5)
+    calls = []
+    policy.text_encoder.model.register_forward_hook(lambda *args: calls.append(1))
+    batch = raw_batch(tasks=["open the microwave", "turn on the light switch"])
+    for episode in range(3):
+        policy.reset()
+        for _ in range(5):
+            policy.select_action(preprocessor(dict(batch)))
+        assert len(calls) == episode + 1
+    # A new instruction mid-episode is encoded too: the cache is keyed by the tokens, not by the step.
+    policy.select_action(preprocessor(raw_batch(tasks=["slide the door", "open the hinge cabinet"])))
+    assert len(calls) == 4
+
+
+def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
+    policy, preprocessor, _ = _policy(tiny_t5, use_feature_reuse=True, mllm_embedding_dim=16)
+    batch = preprocessor(raw_batch())
+    first = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.zeros(2, 16)})
+    second = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 3, 16)})
+    assert not torch.allclose(first, second)
+    loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 16)})
+    loss.backward()
+    assert policy.feature_reuse.ln_mlp.net[1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="use_feature_reuse=true needs 'observation.mllm_embedding'"):
+        policy.forward(batch)
+
+
+def test_without_feature_reuse_there_is_no_mllm_path(tiny_t5):
+    policy, _, _ = _policy(tiny_t5)
+    assert policy.feature_reuse is None
+    assert not any("feature_reuse" in name for name, _ in policy.named_parameters())
+
+
+def test_frozen_encoders_are_not_trained_and_fine_tuning_uses_the_backbone_rate(tiny_t5):
+    frozen, _, _ = _policy(tiny_t5)
+    groups = frozen.get_optim_params()
+    assert len(groups) == 1
+    trained = {id(p) for p in groups[0]["params"]}
+    assert not any(id(p) in trained for p in frozen.text_encoder.model.parameters())
+    assert not any(id(p) in trained for p in frozen.image_encoder.backbone.parameters())
+    tuned, _, _ = _policy(tiny_t5, freeze_image_encoder=False, optimizer_lr_backbone=1e-6)
+    groups = tuned.get_optim_params()
+    assert groups[1]["lr"] == 1e-6
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in tuned.image_encoder.backbone.parameters()}
+
+
+def test_missing_camera_is_named(tiny_t5):
+    policy, preprocessor, _ = _policy(tiny_t5)
+    batch = preprocessor(raw_batch())
+    del batch[CAMERAS[1]]
+    with pytest.raises(ValueError, match="missing \\['observation.images.right'\\]"):
+        policy.select_action(batch)
+
+
+def test_wrong_state_dimension_is_named(tiny_t5):
+    policy, preprocessor, _ = _policy(tiny_t5)
+    batch = raw_batch()
+    batch["observation.state"] = torch.zeros(2, 7)
+    processed = make_oci_pre_post_processors(policy.config)[0](batch)
+    with pytest.raises(
+        ValueError, match="'observation.state' has 7 values per step, the policy was built for 9"
+    ):
+        policy.select_action(processed)
+
+
+@pytest.mark.parametrize("task", ["", "   "])
+def test_empty_task_is_an_error(tiny_t5, task):
+    _, preprocessor, _ = _policy(tiny_t5)
+    with pytest.raises(ValueError, match=r"empty task string for batch element\(s\) \[1\]"):
+        preprocessor(raw_batch(tasks=["open the microwave", task]))
+
+
+def test_batch_without_task_is_an_error(tiny_t5):
+    _, preprocessor, _ = _policy(tiny_t5)
+    batch = raw_batch()
+    del batch["task"]
+    with pytest.raises(ValueError, match="no 'task' string"):
+        preprocessor(batch)
+
+
+def test_checkpoint_of_another_policy_type_is_refused(tmp_path):
+    inputs, outputs = features()
+    act = ACTPolicy(
+        ACTConfig(
+            input_features=inputs, output_features=outputs, device="cpu", pretrained_backbone_weights=None
+        )
+    )
+    act.save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="holds a 'act' policy, not an 'oci' one"):
+        OCIPolicy.from_pretrained(tmp_path)
+
+
+def test_config_rejects_inconsistent_settings(tiny_t5):
+    kwargs = tiny_config_kwargs(tiny_t5)
+    with pytest.raises(ValueError, match="augment_instruction=true needs an MLLM backend"):
+        OCIConfig(**kwargs, augment_instruction=True)
+    with pytest.raises(ValueError, match="n_action_steps"):
+        OCIConfig(**{**kwargs, "chunk_size": 2}, n_action_steps=3)
+    with pytest.raises(ValueError, match="divisible"):
+        OCIConfig(**{**kwargs, "attention_rates": (1, 2, 4)})
+    with pytest.raises(ValueError, match="unknown image encoder"):
+        OCIPolicy(OCIConfig(**{**kwargs, "image_encoder": "vgg"}))
