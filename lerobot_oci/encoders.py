@@ -230,16 +230,12 @@ class TextEncoder(nn.Module):
     @torch.no_grad()
     def _language_features(self, token_ids: Tensor, attention_mask: Tensor) -> Tensor:
         keys = [row.tobytes() for row in token_ids.cpu().numpy()]
-        unique = list(
-            {key: i for i, key in reversed(list(enumerate(keys))) if key not in self._cache}.values()
-        )
+        unique = list({key: i for i, key in reversed(list(enumerate(keys))) if key not in self._cache}.values())
         if unique:
             if len(self._cache) + len(unique) > self.max_cache_entries:
                 self._cache.clear()
             rows = torch.tensor(unique, device=token_ids.device)
-            hidden = self.model(
-                input_ids=token_ids[rows], attention_mask=attention_mask[rows].long()
-            ).last_hidden_state
+            hidden = self.model(input_ids=token_ids[rows], attention_mask=attention_mask[rows].long()).last_hidden_state
             for row, features in zip(unique, hidden, strict=True):
                 self._cache[keys[row]] = features
         return torch.stack([self._cache[key] for key in keys])

@@ -119,9 +119,7 @@ class CrossAttentionBlock(nn.Module):
         self.norm_m = nn.LayerNorm(dim)
         self.attention = MultiScaleCrossAttention(dim, rates, dropout)
         self.norm_ff = nn.LayerNorm(dim)
-        self.ff = nn.Sequential(
-            nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim)
-        )
+        self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
 
     def forward(self, query: Tensor, memory: Tensor, memory_valid: Tensor) -> Tensor:
         x = query + self.attention(self.norm_q(query), self.norm_m(memory), memory_valid)

@@ -102,7 +102,7 @@ def relative_direction(box: Box, robot_box: Box) -> str:
     if abs(dx) < 1e-9 and abs(dy) < 1e-9:
         return "bottom"
     angle = math.degrees(math.atan2(dy, dx)) % 360.0
-    return DIRECTIONS[int(math.floor((angle + 22.5) / 45.0)) % 8]
+    return DIRECTIONS[math.floor((angle + 22.5) / 45.0) % 8]
 
 
 @dataclass(frozen=True)
@@ -169,9 +169,7 @@ class AugmentedInstruction:
         text = self.instruction.strip()
         sentences: list[str] = []
         for obj in self.objects:
-            match = (
-                re.search(re.escape(obj.name), text, flags=re.IGNORECASE) if use_absolute_position else None
-            )
+            match = re.search(re.escape(obj.name), text, flags=re.IGNORECASE) if use_absolute_position else None
             if match:
                 text = f"{text[: match.end()]} {format_box(obj.box)}{text[match.end() :]}"
             elif use_absolute_position and not use_relative_position:

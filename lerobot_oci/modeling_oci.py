@@ -14,10 +14,14 @@ The network sees tensors only: the MLLM embedding arrives in the batch as `obser
 from __future__ import annotations
 
 from collections import deque
+from importlib.resources import files
 
 import torch
 import torch.nn.functional as F
-from lerobot.policies.pretrained import PreTrainedPolicy
+from huggingface_hub import ModelCard, ModelCardData
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.datasets import LeRobotDatasetMetadata
+from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
@@ -139,6 +143,31 @@ class OCIPolicy(PreTrainedPolicy):
         loss = (error.mean(-1) * keep).sum() / keep.sum().clamp(min=1)
         return loss, {"loss": loss.item()}
 
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg: TrainPipelineConfig | None = None,
+        dataset_meta: LeRobotDatasetMetadata | None = None,
+    ) -> ModelCard:
+        """The card `push_to_hub` uploads: LeRobot's metadata with OCI's own template (the Hub validates it)."""
+        card_data = ModelCardData(
+            license=license or "apache-2.0",
+            library_name="lerobot",
+            pipeline_tag="robotics",
+            tags=sorted(set(tags or []) | {"robotics", "lerobot", model_type, "oci"}),
+            model_name=model_type,
+            datasets=dataset_repo_id,
+        )
+        context = _build_card_context(cfg, dataset_meta, self.config.input_features, self.config.output_features)
+        template = files("lerobot_oci.templates").joinpath("model_card.md").read_text(encoding="utf-8")
+        card = ModelCard.from_template(
+            card_data, template_str=template, oci=self.config, policy_repo_id=self.config.repo_id, **context
+        )
+        return card
+
     # ------------------------------------------------------------------------------------- network
 
     def _check_batch(self, batch: dict[str, Tensor]) -> None:
@@ -150,8 +179,7 @@ class OCIPolicy(PreTrainedPolicy):
                 else ""
             )
             raise ValueError(
-                f"the batch is missing {missing}; this policy was configured with cameras "
-                f"{self.camera_keys}{hint}"
+                f"the batch is missing {missing}; this policy was configured with cameras {self.camera_keys}{hint}"
             )
         if self.state_dim:
             if OBS_STATE not in batch:
@@ -172,9 +200,7 @@ class OCIPolicy(PreTrainedPolicy):
         images = torch.stack([batch[key] for key in self.camera_keys], dim=1)  # (B, V, 3, H, W)
         b, v = images.shape[:2]
         image_tokens = self.image_encoder(images.flatten(0, 1)).unflatten(0, (b, v))
-        image_tokens = (
-            image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)
-        ).flatten(1, 2)
+        image_tokens = (image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)).flatten(1, 2)
         text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
         text_tokens = self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed
         parts, valid = (

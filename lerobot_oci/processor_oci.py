@@ -61,9 +61,7 @@ class InstructionAugmentationStep(ComplementaryDataProcessorStep):
         try:
             augmented = [self._backend.augment({}, task) for task in tasks]
         except InstructionFormatError as error:
-            raise ValueError(
-                f"the MLLM backend '{self.backend}' gave an invalid instruction: {error}"
-            ) from error
+            raise ValueError(f"the MLLM backend '{self.backend}' gave an invalid instruction: {error}") from error
         complementary_data[self.task_key] = [
             a.to_text(self.use_absolute_position, self.use_relative_position) for a in augmented
         ]
@@ -126,6 +124,4 @@ def make_oci_pre_post_processors(
         steps.to_device,
         steps.normalize,
     ]
-    return make_policy_processor_pipelines(
-        input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu]
-    )
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])

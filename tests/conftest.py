@@ -25,9 +25,7 @@ def _tokenizer_corpus() -> list[str]:
     lines = [words]
     for _ in range(300):
         box = [round(rng.random(), 3) for _ in range(4)]
-        lines.append(
-            f"Pick up the cube [{box[0]:.3f}, {box[1]:.3f}, {box[2]:.3f}, {box[3]:.3f}] left right top"
-        )
+        lines.append(f"Pick up the cube [{box[0]:.3f}, {box[1]:.3f}, {box[2]:.3f}, {box[3]:.3f}] left right top")
     return lines
 
 
@@ -39,9 +37,7 @@ def make_tokenizer(folder: Path) -> PreTrainedTokenizerFast:
     tok.decoder = decoders.BPEDecoder()
     trainer = trainers.BpeTrainer(vocab_size=300, special_tokens=["<pad>", "</s>", "<unk>"])
     tok.train_from_iterator(_tokenizer_corpus(), trainer)
-    fast = PreTrainedTokenizerFast(
-        tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>"
-    )
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
     fast.save_pretrained(folder)
     return fast
 
@@ -115,9 +111,7 @@ def tiny_config_kwargs(text_encoder: Path, image_size: int = 32) -> dict:
     )
 
 
-def raw_batch(
-    batch_size: int = 2, image_size: int = 32, seed: int = 0, tasks: list[str] | None = None
-) -> dict:
+def raw_batch(batch_size: int = 2, image_size: int = 32, seed: int = 0, tasks: list[str] | None = None) -> dict:
     """An unprocessed batch as the dataloader gives it: images in [0, 1], state, action and task strings."""
     g = torch.Generator().manual_seed(seed)
     batch = {key: torch.rand(batch_size, 3, image_size, image_size, generator=g) for key in CAMERAS}
@@ -132,9 +126,7 @@ def box_instruction(box: tuple[float, float, float, float]) -> str:
     return AugmentedInstruction.from_boxes("pick up the cube", {"cube": box}, (0.3, 0.0, 0.7, 0.3)).to_text()
 
 
-def make_lerobot_dataset(
-    root: Path, n_episodes: int = 3, n_frames: int = 6, image_size: int = 32, seed: int = 0
-):
+def make_lerobot_dataset(root: Path, n_episodes: int = 3, n_frames: int = 6, image_size: int = 32, seed: int = 0):
     """A LeRobot v3 dataset with two camera views, 9-d state and action, and one task per episode."""
     from lerobot.datasets import LeRobotDataset
 
@@ -151,10 +143,7 @@ def make_lerobot_dataset(
     tasks = ["open the microwave", "turn on the light switch", "slide the cabinet door open"]
     for episode in range(n_episodes):
         for _ in range(n_frames):
-            frame = {
-                key: (torch.rand(image_size, image_size, 3, generator=g) * 255).byte().numpy()
-                for key in CAMERAS
-            }
+            frame = {key: (torch.rand(image_size, image_size, 3, generator=g) * 255).byte().numpy() for key in CAMERAS}
             frame[OBS_STATE] = torch.randn(STATE_DIM, generator=g).numpy()
             frame[ACTION] = torch.randn(ACTION_DIM, generator=g).numpy()
             frame["task"] = tasks[episode % len(tasks)]

@@ -48,8 +48,7 @@ def test_plain_instruction_passes_through():
 def test_object_not_named_in_the_instruction_gets_its_own_sentence():
     augmented = AugmentedInstruction.from_boxes("open it", {"microwave": (0.1, 0.5, 0.3, 0.7)}, ROBOT)
     assert (
-        augmented.to_text(use_relative_position=False)
-        == "open it. The microwave is at [0.100, 0.500, 0.300, 0.700]."
+        augmented.to_text(use_relative_position=False) == "open it. The microwave is at [0.100, 0.500, 0.300, 0.700]."
     )
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from conftest import CAMERAS, features, raw_batch, tiny_config_kwargs
@@ -76,7 +78,7 @@ def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
     loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 16)})
     loss.backward()
     assert policy.feature_reuse.ln_mlp.net[1].weight.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="use_feature_reuse=true needs 'observation.mllm_embedding'"):
+    with pytest.raises(ValueError, match=re.escape("use_feature_reuse=true needs 'observation.mllm_embedding'")):
         policy.forward(batch)
 
 
@@ -103,17 +105,17 @@ def test_missing_camera_is_named(tiny_t5):
     policy, preprocessor, _ = _policy(tiny_t5)
     batch = preprocessor(raw_batch())
     del batch[CAMERAS[1]]
-    with pytest.raises(ValueError, match="missing \\['observation.images.right'\\]"):
+    with pytest.raises(ValueError, match=re.escape("missing ['observation.images.right']")):
         policy.select_action(batch)
 
 
 def test_wrong_state_dimension_is_named(tiny_t5):
-    policy, preprocessor, _ = _policy(tiny_t5)
+    policy, _, _ = _policy(tiny_t5)
     batch = raw_batch()
     batch["observation.state"] = torch.zeros(2, 7)
     processed = make_oci_pre_post_processors(policy.config)[0](batch)
     with pytest.raises(
-        ValueError, match="'observation.state' has 7 values per step, the policy was built for 9"
+        ValueError, match=re.escape("'observation.state' has 7 values per step, the policy was built for 9")
     ):
         policy.select_action(processed)
 
@@ -136,9 +138,7 @@ def test_batch_without_task_is_an_error(tiny_t5):
 def test_checkpoint_of_another_policy_type_is_refused(tmp_path):
     inputs, outputs = features()
     act = ACTPolicy(
-        ACTConfig(
-            input_features=inputs, output_features=outputs, device="cpu", pretrained_backbone_weights=None
-        )
+        ACTConfig(input_features=inputs, output_features=outputs, device="cpu", pretrained_backbone_weights=None)
     )
     act.save_pretrained(tmp_path)
     with pytest.raises(ValueError, match="holds a 'act' policy, not an 'oci' one"):
@@ -155,3 +155,12 @@ def test_config_rejects_inconsistent_settings(tiny_t5):
         OCIConfig(**{**kwargs, "attention_rates": (1, 2, 4)})
     with pytest.raises(ValueError, match="unknown image encoder"):
         OCIPolicy(OCIConfig(**{**kwargs, "image_encoder": "vgg"}))
+
+
+def test_model_card_describes_the_oci_checkpoint(tiny_t5):
+    policy, _, _ = _policy(tiny_t5, use_feature_reuse=True, repo_id="me/oci_kitchen")
+    card = policy.generate_model_card("me/kitchen", "oci", None, ["franka"]).content
+    assert "# OCI policy: me/oci_kitchen" in card
+    assert "| feature reuse | True |" in card
+    assert f"`{tiny_t5}`" in card and "lerobot-eval --policy.path=me/oci_kitchen" in card
+    assert "- oci" in card and "- franka" in card

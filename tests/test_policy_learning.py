@@ -8,9 +8,7 @@ from conftest import CAMERAS, box_instruction, tiny_config_kwargs
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
 
 BOXES = [(0.1, 0.6, 0.2, 0.7), (0.8, 0.6, 0.9, 0.7), (0.1, 0.3, 0.2, 0.4), (0.8, 0.3, 0.9, 0.4)]
-IDENTITY_STATS = {
-    key: {"mean": torch.zeros(9), "std": torch.ones(9)} for key in ("observation.state", "action")
-}
+IDENTITY_STATS = {key: {"mean": torch.zeros(9), "std": torch.ones(9)} for key in ("observation.state", "action")}
 
 
 def _targets() -> torch.Tensor:
@@ -54,9 +52,7 @@ def test_boxes_in_the_text_drive_the_action(tiny_t5):
 
     # The same pixels with two different augmented instructions give the two different right actions.
     policy.reset()
-    left, right = (
-        policy.select_action(preprocessor(_batch(torch.tensor([i]), augmented=True)))[0] for i in (0, 1)
-    )
+    left, right = (policy.select_action(preprocessor(_batch(torch.tensor([i]), augmented=True)))[0] for i in (0, 1))
     targets = _targets()
     assert torch.dist(left, right) > 0.5 * torch.dist(targets[0], targets[1])
     assert torch.dist(left, targets[0]) < torch.dist(left, targets[1])

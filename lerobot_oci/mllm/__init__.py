@@ -17,9 +17,7 @@ def make_backend(config: MLLMConfig) -> MLLMBackend:
     try:
         factory = BACKENDS[config.backend]
     except KeyError:
-        raise ValueError(
-            f"unknown MLLM backend {config.backend!r}; available: {', '.join(sorted(BACKENDS))}"
-        ) from None
+        raise ValueError(f"unknown MLLM backend {config.backend!r}; available: {', '.join(sorted(BACKENDS))}") from None
     return factory(config)
 
 
