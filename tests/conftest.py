@@ -42,48 +42,31 @@ def make_tokenizer(folder: Path) -> PreTrainedTokenizerFast:
     return fast
 
 
-def save_tiny_t5(folder: Path) -> Path:
-    """A 2-layer T5 encoder (T5-small's architecture at toy width) plus tokenizer, as `save_pretrained` writes."""
-    tokenizer = make_tokenizer(folder)
-    config = T5Config(
-        vocab_size=len(tokenizer),
-        d_model=32,
-        d_kv=8,
-        d_ff=64,
-        num_layers=2,
-        num_heads=4,
-        pad_token_id=0,
-        decoder_start_token_id=0,
-    )
+def save_tiny_text_encoder(folder: Path, architecture: str) -> Path:
+    """A 2-layer `t5` encoder (T5-small's architecture) or `bert` (MiniLM's) at toy width, plus tokenizer,
+    written with `save_pretrained` so the real loading path reads it."""
+    vocab_size = len(make_tokenizer(folder))
+    if architecture == "t5":
+        config = T5Config(vocab_size=vocab_size, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4)
+        model_cls = T5EncoderModel
+    else:
+        config = BertConfig(
+            vocab_size=vocab_size, hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64
+        )
+        model_cls = BertModel
     torch.manual_seed(0)
-    T5EncoderModel(config).save_pretrained(folder)
-    return folder
-
-
-def save_tiny_bert(folder: Path) -> Path:
-    """A 2-layer BERT (MiniLM's architecture at toy width) plus tokenizer."""
-    tokenizer = make_tokenizer(folder)
-    config = BertConfig(
-        vocab_size=len(tokenizer),
-        hidden_size=32,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        intermediate_size=64,
-        max_position_embeddings=128,
-    )
-    torch.manual_seed(0)
-    BertModel(config).save_pretrained(folder)
+    model_cls(config).save_pretrained(folder)
     return folder
 
 
 @pytest.fixture(scope="session")
 def tiny_t5(tmp_path_factory) -> Path:
-    return save_tiny_t5(tmp_path_factory.mktemp("tiny_t5"))
+    return save_tiny_text_encoder(tmp_path_factory.mktemp("tiny_t5"), "t5")
 
 
 @pytest.fixture(scope="session")
 def tiny_bert(tmp_path_factory) -> Path:
-    return save_tiny_bert(tmp_path_factory.mktemp("tiny_bert"))
+    return save_tiny_text_encoder(tmp_path_factory.mktemp("tiny_bert"), "bert")
 
 
 def features(image_size: int = 32) -> tuple[dict[str, PolicyFeature], dict[str, PolicyFeature]]:
