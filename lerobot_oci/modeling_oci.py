@@ -163,10 +163,9 @@ class OCIPolicy(PreTrainedPolicy):
         )
         context = _build_card_context(cfg, dataset_meta, self.config.input_features, self.config.output_features)
         template = files("lerobot_oci.templates").joinpath("model_card.md").read_text(encoding="utf-8")
-        card = ModelCard.from_template(
+        return ModelCard.from_template(
             card_data, template_str=template, oci=self.config, policy_repo_id=self.config.repo_id, **context
         )
-        return card
 
     # ------------------------------------------------------------------------------------- network
 
@@ -189,11 +188,18 @@ class OCIPolicy(PreTrainedPolicy):
                     f"'{OBS_STATE}' has {batch[OBS_STATE].shape[-1]} values per step, the policy was built "
                     f"for {self.state_dim}"
                 )
-        if self.feature_reuse is not None and OBS_MLLM_EMBEDDING not in batch:
-            raise ValueError(
-                f"use_feature_reuse=true needs '{OBS_MLLM_EMBEDDING}' in the batch (the preprocessor's MLLM "
-                "step adds it); use a backend with embeddings or set use_feature_reuse=false"
-            )
+        if self.feature_reuse is not None:
+            if OBS_MLLM_EMBEDDING not in batch:
+                raise ValueError(
+                    f"use_feature_reuse=true needs '{OBS_MLLM_EMBEDDING}' in the batch (the preprocessor's MLLM "
+                    "step adds it); use a backend with embeddings or set use_feature_reuse=false"
+                )
+            width = batch[OBS_MLLM_EMBEDDING].shape[-1]
+            if width != self.config.mllm_embedding_dim:
+                raise ValueError(
+                    f"the MLLM embedding has width {width}, the policy was built for "
+                    f"mllm_embedding_dim={self.config.mllm_embedding_dim}"
+                )
 
     def _tokens(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
         """The multimodal sequence M, its validity mask and the state token."""

@@ -10,8 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.lerobot_types import TransitionKey
 from lerobot.processor import (
     ComplementaryDataProcessorStep,
     PolicyAction,
@@ -21,6 +23,7 @@ from lerobot.processor import (
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
+from lerobot.utils.constants import OBS_IMAGES
 from transformers import AutoTokenizer
 
 from lerobot_oci.configuration_oci import OCIConfig
@@ -58,14 +61,31 @@ class InstructionAugmentationStep(ComplementaryDataProcessorStep):
         empty = [i for i, task in enumerate(tasks) if not isinstance(task, str) or not task.strip()]
         if empty:
             raise ValueError(f"empty task string for batch element(s) {empty}: OCI needs an instruction")
+        images = self._frames(len(tasks)) if self._backend.needs_images else [{} for _ in tasks]
         try:
-            augmented = [self._backend.augment({}, task) for task in tasks]
+            augmented = [self._backend.augment(frame, task) for frame, task in zip(images, tasks, strict=True)]
         except InstructionFormatError as error:
             raise ValueError(f"the MLLM backend '{self.backend}' gave an invalid instruction: {error}") from error
         complementary_data[self.task_key] = [
             a.to_text(self.use_absolute_position, self.use_relative_position) for a in augmented
         ]
         return complementary_data
+
+    def _frames(self, batch_size: int) -> list[dict[str, np.ndarray]]:
+        """Each sample's camera images as HWC uint8 arrays keyed by camera name (what backends read)."""
+        observation = self.transition.get(TransitionKey.OBSERVATION) or {}
+        cameras = {
+            key.removeprefix(f"{OBS_IMAGES}."): value
+            for key, value in observation.items()
+            if key.startswith(f"{OBS_IMAGES}.")
+        }
+        if not cameras:
+            raise ValueError(f"the MLLM backend '{self.backend}' needs camera images, but the batch has none")
+        as_uint8 = {
+            name: (torch.as_tensor(value).detach().cpu().float().clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1)
+            for name, value in cameras.items()
+        }
+        return [{name: images[i].numpy() for name, images in as_uint8.items()} for i in range(batch_size)]
 
     def get_config(self) -> dict[str, Any]:
         return {

@@ -80,6 +80,8 @@ def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
     assert policy.feature_reuse.ln_mlp.net[1].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match=re.escape("use_feature_reuse=true needs 'observation.mllm_embedding'")):
         policy.forward(batch)
+    with pytest.raises(ValueError, match="has width 8, the policy was built for mllm_embedding_dim=16"):
+        policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 8)})
 
 
 def test_without_feature_reuse_there_is_no_mllm_path(tiny_t5):
@@ -164,3 +166,24 @@ def test_model_card_describes_the_oci_checkpoint(tiny_t5):
     assert "| feature reuse | True |" in card
     assert f"`{tiny_t5}`" in card and "lerobot-eval --policy.path=me/oci_kitchen" in card
     assert "- oci" in card and "- franka" in card
+
+
+def test_backends_that_look_at_the_frame_get_each_samples_images(tiny_t5, monkeypatch):
+    """The instruction step hands a backend every camera of its own sample, as HWC uint8."""
+    from lerobot_oci.instruction import AugmentedInstruction
+    from lerobot_oci.mllm.none import PlainInstructionBackend
+
+    seen = []
+
+    def augment(self, images, instruction):
+        seen.append({name: image.copy() for name, image in images.items()})
+        return AugmentedInstruction.plain(instruction)
+
+    monkeypatch.setattr(PlainInstructionBackend, "needs_images", True)
+    monkeypatch.setattr(PlainInstructionBackend, "augment", augment)
+    _, preprocessor, _ = _policy(tiny_t5)
+    batch = raw_batch()
+    preprocessor(dict(batch))
+    assert [sorted(images) for images in seen] == [["left", "right"], ["left", "right"]]
+    expected = (batch[CAMERAS[1]][1].permute(1, 2, 0) * 255).round().byte().numpy()
+    assert seen[1]["right"].dtype.name == "uint8" and (seen[1]["right"] == expected).all()

@@ -29,6 +29,8 @@ class MLLMBackend(abc.ABC):
     """
 
     name: str
+    needs_images: bool = True
+    """False for backends that never look at the frame, so the preprocessor skips converting it."""
 
     @property
     @abc.abstractmethod

@@ -12,6 +12,7 @@ class PlainInstructionBackend(MLLMBackend):
     """Passes the instruction through; a policy using it needs no MLLM at run time."""
 
     name = "none"
+    needs_images = False
 
     @property
     def embedding_dim(self) -> None:
