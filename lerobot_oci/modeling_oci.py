@@ -132,11 +132,8 @@ class OCIPolicy(PreTrainedPolicy):
                 f"action target shape {tuple(target.shape)} does not match the prediction "
                 f"{tuple(prediction.shape)} (chunk_size={self.config.chunk_size}, action_dim={self.action_dim})"
             )
-        error = (
-            F.mse_loss(prediction, target, reduction="none")
-            if self.config.loss == "mse"
-            else (F.l1_loss(prediction, target, reduction="none"))
-        )
+        loss_fn = F.mse_loss if self.config.loss == "mse" else F.l1_loss
+        error = loss_fn(prediction, target, reduction="none")
         keep = torch.ones(error.shape[:2], dtype=torch.bool, device=error.device)
         if ACTION_IS_PAD in batch:
             keep = ~batch[ACTION_IS_PAD].reshape(keep.shape)
@@ -209,15 +206,14 @@ class OCIPolicy(PreTrainedPolicy):
         image_tokens = (image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)).flatten(1, 2)
         text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
         text_tokens = self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed
-        parts, valid = (
-            [image_tokens, text_tokens],
-            [torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=text_mask.device), text_mask],
-        )
+        parts = [image_tokens, text_tokens]
         state_token = None
         if self.state_proj is not None:
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
             parts.append(state_token)
-            valid.append(valid[0][:, :1])
+        # Image and state tokens are always present; only the text has padding.
+        always = torch.ones(b, image_tokens.shape[1], dtype=torch.bool, device=text_mask.device)
+        valid = [always, text_mask] + ([always[:, :1]] if state_token is not None else [])
         return torch.cat(parts, dim=1), torch.cat(valid, dim=1), state_token
 
     def _predict(self, batch: dict[str, Tensor]) -> Tensor:
