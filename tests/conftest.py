@@ -134,3 +134,29 @@ def make_lerobot_dataset(root: Path, n_episodes: int = 3, n_frames: int = 6, ima
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+def tiny_train_args(
+    root: Path, text_encoder: Path, output: Path, steps: int, batch_size: int, repo_id: str = "local/oci_tiny"
+) -> list[str]:
+    """`lerobot-train` arguments for a tiny OCI (real architectures, random image weights) on `root`."""
+    return [
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        "--policy.type=oci",
+        f"--policy.text_encoder={text_encoder}",
+        "--policy.image_encoder=resnet18",
+        "--policy.image_encoder_weights=null",
+        "--policy.dim_model=32",
+        "--policy.attention_rates=[1,2,4,8]",
+        "--policy.head_hidden_dim=64",
+        "--policy.tokenizer_max_length=48",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        "--num_workers=0",
+        f"--output_dir={output}",
+        "--wandb.enable=false",
+    ]

@@ -9,36 +9,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_lerobot_dataset
+from conftest import make_lerobot_dataset, tiny_train_args
 from lerobot.configs import PreTrainedConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 BIN = Path(sys.executable).parent
-
-
-def _train_args(root: Path, text_encoder: Path, output: Path, steps: int, batch_size: int) -> list[str]:
-    """`lerobot-train` arguments for a tiny OCI (real architectures, random image weights) on `root`."""
-    return [
-        "--dataset.repo_id=local/oci_tiny",
-        f"--dataset.root={root}",
-        "--policy.type=oci",
-        f"--policy.text_encoder={text_encoder}",
-        "--policy.image_encoder=resnet18",
-        "--policy.image_encoder_weights=null",
-        "--policy.dim_model=32",
-        "--policy.attention_rates=[1,2,4,8]",
-        "--policy.head_hidden_dim=64",
-        "--policy.tokenizer_max_length=48",
-        "--policy.push_to_hub=false",
-        "--policy.device=cpu",
-        f"--steps={steps}",
-        f"--batch_size={batch_size}",
-        f"--save_freq={steps}",
-        "--num_workers=0",
-        f"--output_dir={output}",
-        "--wandb.enable=false",
-    ]
 
 
 def test_plugin_resolves_after_register_third_party_plugins_only():
@@ -76,7 +52,7 @@ def test_lerobot_train_then_reload_gives_the_same_actions(tmp_path, tiny_t5):
     output = tmp_path / "train"
     command = [
         str(BIN / "lerobot-train"),
-        *_train_args(root, tiny_t5, output, steps=6, batch_size=4),
+        *tiny_train_args(root, tiny_t5, output, steps=6, batch_size=4),
         "--policy.chunk_size=2",
         "--policy.n_action_steps=2",
         "--log_freq=2",
@@ -124,7 +100,7 @@ def test_accelerate_launch_trains_on_two_processes(tmp_path, tiny_t5):
         "--mixed_precision=no",
         "--dynamo_backend=no",
         str(BIN / "lerobot-train"),
-        *_train_args(root, tiny_t5, tmp_path / "train", steps=3, batch_size=2),
+        *tiny_train_args(root, tiny_t5, tmp_path / "train", steps=3, batch_size=2),
     ]
     result = subprocess.run(command, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

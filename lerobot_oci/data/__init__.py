@@ -1,0 +1,1 @@
+"""Dataset writers and converters that produce LeRobot v3 datasets for OCI."""

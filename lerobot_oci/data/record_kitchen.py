@@ -1,0 +1,259 @@
+"""Record scripted-expert demonstrations of the Kitchen tasks as a LeRobot v3 dataset.
+
+Only strictly successful episodes are kept (rejection sampling over seeds). Episodes are written round-robin
+over the tasks (episode `r * n_tasks + t` is the r-th demonstration of task t), so LeRobot's
+`--dataset.episodes='[0, ..., 10 * n_tasks - 1]'` selects the first 10 demonstrations of every task. Beside
+LeRobot's own metadata, `meta/kitchen_recording.json` keeps, per episode, its task, seed, kitchen offset,
+first-frame simulator state and the first frame's ground-truth boxes in every view, for MLLM labels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import platform
+import sys
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets import LeRobotDataset
+from tqdm import tqdm
+
+from lerobot_oci.data.features import camera_feature, vector_feature
+from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
+from lerobot_oci.envs.kitchen.config import KITCHEN_FPS
+from lerobot_oci.envs.kitchen.tasks import resolve_tasks
+
+DEFAULT_REPO_ID = "local/kitchen"
+RECORDING_FILE = "meta/kitchen_recording.json"
+JOINT_NAMES = [*(f"joint_{i}" for i in range(1, 8)), "finger_left", "finger_right"]
+SEEDS_PER_TASK = 100_000
+
+
+@dataclass
+class Episode:
+    """One expert episode: every view's frames, the states the expert saw and the actions it took."""
+
+    task: str
+    instruction: str
+    seed: int
+    frames: dict[str, np.ndarray]
+    states: np.ndarray
+    actions: np.ndarray
+    kitchen_offset: list[float]
+    first_state: list[float]
+    first_boxes: dict[str, dict[str, list[float]]]
+
+
+@dataclass
+class RecordingReport:
+    """What was kept, how many attempts it took per task, and where it went."""
+
+    root: str
+    repo_id: str
+    settings: dict
+    attempts: dict[str, int] = field(default_factory=dict)
+    kept: dict[str, int] = field(default_factory=dict)
+    rejected_seeds: dict[str, list[int]] = field(default_factory=dict)
+    episodes: list[dict] = field(default_factory=list)
+
+    def summary(self) -> str:
+        lines = [f"wrote {len(self.episodes)} episodes to {self.root} ({self.repo_id})"]
+        for task, kept in self.kept.items():
+            attempts = self.attempts[task]
+            lines.append(f"  {task}: kept {kept} of {attempts} expert attempts ({100 * kept / attempts:.0f} %)")
+        return "\n".join(lines)
+
+
+_worker_env = None
+_worker_expert = None
+
+
+def _init_worker(env_kwargs: dict) -> None:
+    """Each worker process builds its own simulator and renderer once."""
+    global _worker_env, _worker_expert
+    from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+    from lerobot_oci.envs.kitchen.expert import ScriptedExpert
+
+    _worker_env = FrankaKitchenEnv(**env_kwargs)
+    _worker_expert = ScriptedExpert(_worker_env)
+
+
+def _record_one(job: tuple[str, int]) -> Episode | None:
+    """Run the expert on (task, seed) in this worker; the episode if it succeeded, else None."""
+    from lerobot_oci.envs.kitchen.expert import rollout
+
+    task, seed = job
+    env = _worker_env
+    frames: dict[str, list[np.ndarray]] = {view: [] for view in env.view_names}
+    states, actions = [], []
+    first: dict = {}
+
+    def keep(observation: dict, action: np.ndarray) -> None:
+        if not first:
+            first["state"] = [float(x) for x in (*env.data.qpos, *env.kitchen_offset)]
+            first["boxes"] = {view: {k: v.tolist() for k, v in env.object_boxes(view).items()} for view in frames}
+        for view, image in observation["pixels"].items():
+            frames[view].append(image)
+        states.append(observation["agent_pos"])
+        actions.append(action)
+
+    success, _ = rollout(env, _worker_expert, seed, task=task, on_step=keep)
+    if not success:
+        return None
+    return Episode(
+        task=task,
+        instruction=env.task_description,
+        seed=seed,
+        frames={view: np.stack(images) for view, images in frames.items()},
+        states=np.stack(states).astype(np.float32),
+        actions=np.stack(actions).astype(np.float32),
+        kitchen_offset=[float(x) for x in env.kitchen_offset],
+        first_state=first["state"],
+        first_boxes=first["boxes"],
+    )
+
+
+def kitchen_features(views: list[str], image_size: int, use_videos: bool = True) -> dict:
+    """The dataset's features: one camera per view, the 9 joint positions, the 9-d action."""
+    features = {f"observation.images.{view}": camera_feature((image_size, image_size, 3), use_videos) for view in views}
+    features["observation.state"] = vector_feature(JOINT_NAMES)
+    features["action"] = vector_feature([f"{name}_delta" for name in JOINT_NAMES])
+    return features
+
+
+def _write_episode(dataset: LeRobotDataset, episode: Episode) -> None:
+    for index in range(len(episode.actions)):
+        frame = {f"observation.images.{view}": images[index] for view, images in episode.frames.items()}
+        frame["observation.state"] = episode.states[index]
+        frame["action"] = episode.actions[index]
+        frame["task"] = episode.instruction
+        dataset.add_frame(frame)
+    dataset.save_episode()
+
+
+def record_kitchen(
+    root: str | Path,
+    tasks: str = "all",
+    episodes_per_task: int = 25,
+    repo_id: str = DEFAULT_REPO_ID,
+    camera_views: str = "left,right",
+    image_size: int = 128,
+    layout_noise: float = 0.0,
+    seed: int = 0,
+    workers: int = 2,
+    max_attempts_per_episode: int = 4,
+    use_videos: bool = True,
+) -> RecordingReport:
+    """Record `episodes_per_task` successful expert episodes of every task into a new dataset at `root`."""
+    task_list = [task.name for task in resolve_tasks(tasks)]
+    views = resolve_camera_views(camera_views)
+    if episodes_per_task < 1:
+        raise ValueError("episodes_per_task must be at least 1")
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} already exists; LeRobot datasets are created in a new folder")
+    settings = {
+        "tasks": task_list,
+        "episodes_per_task": episodes_per_task,
+        "camera_views": views,
+        "image_size": image_size,
+        "layout_noise": layout_noise,
+        "seed": seed,
+        "command": " ".join(sys.argv),
+        "python": platform.python_version(),
+    }
+    report = RecordingReport(root=str(root), repo_id=repo_id, settings=settings)
+    env_kwargs = {"task": "all", "camera_views": views, "image_size": image_size, "layout_noise": layout_noise}
+    dataset = LeRobotDataset.create(
+        repo_id,
+        fps=KITCHEN_FPS,
+        features=kitchen_features(views, image_size, use_videos),
+        root=root,
+        robot_type="franka",
+        use_videos=use_videos,
+    )
+    next_seed = {task: seed * 1_000 * SEEDS_PER_TASK + i * SEEDS_PER_TASK for i, task in enumerate(task_list)}
+    ready: dict[str, deque[Episode]] = {task: deque() for task in task_list}
+    report.attempts = dict.fromkeys(task_list, 0)
+    report.kept = dict.fromkeys(task_list, 0)
+    report.rejected_seeds = {task: [] for task in task_list}
+    context = multiprocessing.get_context("spawn")
+    progress = tqdm(total=episodes_per_task * len(task_list), desc="recording Kitchen demonstrations", unit="ep")
+    try:
+        with context.Pool(workers, initializer=_init_worker, initargs=(env_kwargs,)) as pool:
+            while any(report.kept[t] + len(ready[t]) < episodes_per_task for t in task_list):
+                jobs = []
+                for task in task_list:
+                    missing = episodes_per_task - report.kept[task] - len(ready[task])
+                    if report.attempts[task] >= max_attempts_per_episode * episodes_per_task and missing > 0:
+                        raise RuntimeError(
+                            f"the expert succeeded on only {report.kept[task] + len(ready[task])} of "
+                            f"{report.attempts[task]} {task} attempts; see the seeds in the report"
+                        )
+                    for _ in range(min(max(missing, 0), workers)):
+                        jobs.append((task, next_seed[task]))
+                        next_seed[task] += 1
+                for (task, job_seed), episode in zip(jobs, pool.map(_record_one, jobs), strict=True):
+                    report.attempts[task] += 1
+                    if episode is None:
+                        report.rejected_seeds[task].append(job_seed)
+                    else:
+                        ready[task].append(episode)
+                while all(ready[t] for t in task_list):
+                    for task in task_list:
+                        episode = ready[task].popleft()
+                        _write_episode(dataset, episode)
+                        report.kept[task] += 1
+                        report.episodes.append(_episode_record(len(report.episodes), episode))
+                        progress.update()
+                progress.set_postfix(rejected=sum(len(s) for s in report.rejected_seeds.values()))
+    finally:
+        progress.close()
+        dataset.finalize()
+    (root / RECORDING_FILE).write_text(json.dumps(asdict(report), indent=1))
+    return report
+
+
+def _episode_record(index: int, episode: Episode) -> dict:
+    return {
+        "episode_index": index,
+        "task": episode.task,
+        "instruction": episode.instruction,
+        "seed": episode.seed,
+        "length": len(episode.actions),
+        "kitchen_offset": episode.kitchen_offset,
+        "first_state": episode.first_state,
+        "first_boxes": episode.first_boxes,
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", default="all", help="'all' or a comma-separated list of Kitchen task names")
+    parser.add_argument("--episodes-per-task", type=int, default=25)
+    parser.add_argument("--root", type=Path, required=True, help="new folder for the LeRobot dataset")
+    parser.add_argument("--repo-id", default=DEFAULT_REPO_ID)
+    parser.add_argument("--camera-views", default="left,right")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--layout-noise", type=float, default=0.0, help="move the kitchen by up to ± this (m)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+
+
+def run(args: argparse.Namespace) -> int:
+    report = record_kitchen(
+        root=args.root,
+        tasks=args.tasks,
+        episodes_per_task=args.episodes_per_task,
+        repo_id=args.repo_id,
+        camera_views=args.camera_views,
+        image_size=args.image_size,
+        layout_noise=args.layout_noise,
+        seed=args.seed,
+        workers=args.workers,
+    )
+    print(report.summary())
+    return 0

@@ -1,0 +1,1 @@
+"""Simulated benchmarks as LeRobot env plugins; they know nothing of the policy or the MLLM."""

@@ -1,0 +1,72 @@
+"""`KitchenEnvConfig`: the `kitchen` env type for `lerobot-eval --env.type=kitchen` and `lerobot-train`.
+
+Importing this module registers it; it imports no simulator, so registering costs nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
+from lerobot_oci.envs.kitchen.tasks import resolve_tasks
+
+KITCHEN_FPS = 12
+ARM_JOINTS = 9
+
+
+@EnvConfig.register_subclass("kitchen")
+@dataclass
+class KitchenEnvConfig(EnvConfig):
+    """`task`: one of the five task names or `all` (the task is drawn per episode); `camera_views`: which of the
+    named views to render; `layout_noise`: how far (metres, ± in x and y) the kitchen moves per episode."""
+
+    task: str = "microwave"
+    fps: int = KITCHEN_FPS
+    episode_length: int | None = None
+    camera_views: str = "left,right"
+    image_size: int = 128
+    layout_noise: float = 0.0
+    start_noise: float = 0.03
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        resolve_tasks(self.task)
+        views = resolve_camera_views(self.camera_views)
+        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ARM_JOINTS,))}
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(ARM_JOINTS,))
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        for view in views:
+            shape = (self.image_size, self.image_size, 3)
+            self.features[f"pixels/{view}"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+            self.features_map[f"pixels/{view}"] = f"{OBS_IMAGES}.{view}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "task": self.task,
+            "camera_views": self.camera_views,
+            "image_size": self.image_size,
+            "episode_length": self.episode_length,
+            "layout_noise": self.layout_noise,
+            "start_noise": self.start_noise,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """One vector env for the configured task (or for `all`, each sub-env drawing its task per episode)."""
+        from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+
+        make_one = partial(FrankaKitchenEnv, **self.gym_kwargs)
+        if use_async_envs and n_envs > 1:
+            vec = gym.vector.AsyncVectorEnv(
+                [make_one] * n_envs, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+            )
+        else:
+            vec = gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        return {self.type: {0: vec}}

@@ -1,0 +1,149 @@
+"""The Kitchen env: gymnasium's checker, determinism, strict success by the expert, boxes against
+segmentation, the moved layout, and clear errors for bad names."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
+from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+from lerobot_oci.envs.kitchen.expert import ScriptedExpert, rollout
+from lerobot_oci.envs.kitchen.scene import box_iou
+from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = FrankaKitchenEnv(task="all", image_size=96)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_passes_gymnasium_env_checker(task):
+    env = FrankaKitchenEnv(task=task, image_size=32)
+    try:
+        check_env(env, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_observation_is_lerobot_raw_form(env):
+    obs, info = env.reset(seed=3, options={"task": "microwave"})
+    assert set(obs["pixels"]) == {"left", "right"}
+    assert obs["pixels"]["left"].shape == (96, 96, 3) and obs["pixels"]["left"].dtype == np.uint8
+    np.testing.assert_allclose(obs["agent_pos"], env.data.qpos[:9], atol=0.05)
+    assert env.task == "microwave" and env.task_description == TASKS["microwave"].instruction
+    assert info["is_success"] is False
+    assert not np.array_equal(obs["pixels"]["left"], obs["pixels"]["right"])
+
+
+def test_same_seed_same_first_observation_and_expert_episode(env):
+    expert = ScriptedExpert(env)
+
+    def episode(seed):
+        actions = []
+        first = env.reset(seed=seed, options={"task": "light_switch"})[0]
+        success, _ = rollout(env, expert, seed, task="light_switch", on_step=lambda obs, a: actions.append(a))
+        return first, np.stack(actions), success
+
+    first_a, actions_a, success_a = episode(11)
+    first_b, actions_b, success_b = episode(11)
+    first_c, _, _ = episode(12)
+    for view in first_a["pixels"]:
+        np.testing.assert_array_equal(first_a["pixels"][view], first_b["pixels"][view])
+    np.testing.assert_array_equal(first_a["agent_pos"], first_b["agent_pos"])
+    np.testing.assert_array_equal(actions_a, actions_b)
+    assert success_a and success_b
+    assert not np.array_equal(first_a["agent_pos"], first_c["agent_pos"])
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_expert_reaches_strict_success_within_the_horizon(env, task):
+    success, steps = rollout(env, ScriptedExpert(env), seed=5, task=task)
+    assert success, f"expert failed {task}"
+    assert steps <= TASKS[task].max_episode_steps
+    assert TASKS[task].is_success(env.joint_position())
+
+
+def test_all_mode_draws_tasks_per_episode(env):
+    drawn = set()
+    for seed in range(12):
+        env.reset(seed=seed)
+        drawn.add(env.task)
+        assert env.task_description == TASKS[env.task].instruction
+    assert len(drawn) >= 4
+
+
+@pytest.fixture(scope="module")
+def env_224():
+    """At the MLLM's input size, so the light switch (~3 % of the image wide) spans enough pixels."""
+    env = FrankaKitchenEnv(task="all", image_size=224)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_projected_boxes_lie_in_the_image_and_match_segmentation(env_224, task):
+    env = env_224
+    env.reset(seed=0, options={"task": task})
+    for view in env.view_names:
+        boxes, masks = env.object_boxes(view), env.segmentation_boxes(view)
+        assert set(boxes) == {TASKS[task].object_name, ROBOT_NAME}
+        for name, box in boxes.items():
+            assert 0.0 <= box[0] < box[2] <= 1.0 and 0.0 <= box[1] < box[3] <= 1.0, (view, name, box)
+            assert masks[name] is not None, f"{name} not visible in {view}"
+            assert box_iou(box, masks[name]) > 0.5, (view, name, box, masks[name])
+
+
+def test_moving_the_kitchen_moves_the_objects_not_the_robot():
+    env = FrankaKitchenEnv(task="microwave", image_size=64, layout_noise=0.05)
+    scenes = []
+    try:
+        for seed in (1, 2):
+            env.reset(seed=seed)
+            scenes.append(
+                (
+                    env.kitchen_offset.copy(),
+                    env.data.body("microwave").xpos.copy(),
+                    env.data.body("panda0_link0").xpos.copy(),
+                    env.object_boxes("left")["microwave"],
+                )
+            )
+    finally:
+        env.close()
+    (offset_1, microwave_1, base_1, box_1), (offset_2, microwave_2, base_2, box_2) = scenes
+    assert np.abs(offset_1).max() <= 0.05 and not np.allclose(offset_1, offset_2)
+    np.testing.assert_allclose(microwave_2 - microwave_1, offset_2 - offset_1, atol=1e-9)
+    np.testing.assert_array_equal(base_1, base_2)
+    assert np.abs(box_1 - box_2).max() > 0.005
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"task": "open_fridge"}, "unknown Kitchen task"),
+        ({"task": ""}, "no Kitchen task"),
+        ({"camera_views": "left,top"}, "unknown camera view"),
+        ({"layout_noise": -0.1}, "cannot be negative"),
+    ],
+)
+def test_bad_names_get_clear_errors(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        FrankaKitchenEnv(**kwargs)
+
+
+def test_env_config_checks_names_and_maps_features():
+    with pytest.raises(ValueError, match="unknown Kitchen task"):
+        KitchenEnvConfig(task="kettle")
+    with pytest.raises(ValueError, match="unknown camera view"):
+        KitchenEnvConfig(camera_views="front")
+    config = KitchenEnvConfig(task="all", camera_views="right", image_size=64)
+    assert config.features_map == {
+        "action": "action",
+        "agent_pos": "observation.state",
+        "pixels/right": "observation.images.right",
+    }
+    assert config.features["pixels/right"].shape == (64, 64, 3)
