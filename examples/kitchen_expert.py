@@ -52,7 +52,7 @@ def main() -> None:
         rows = list(pool.map(evaluate_cell, *zip(*cells, strict=True)))
     print("| task | layout | strict success | mean / max steps | horizon |\n|---|---|---|---|---|")
     for row in rows:
-        layout = "fixed" if row["layout_noise"] == 0 else f"moved ±{row['layout_noise'] * 100:.0f} cm"
+        layout = "fixed" if row["layout_noise"] == 0 else f"moved (layout_noise={row['layout_noise']})"
         rate = 100 * row["successes"] / row["seeds"]
         print(
             f"| {row['task']} | {layout} | {row['successes']}/{row['seeds']} ({rate:.0f} %) "

@@ -92,6 +92,8 @@ def test_projected_boxes_lie_in_the_image_and_match_segmentation(env_224, task):
     for view in env.view_names:
         boxes, masks = env.object_boxes(view), env.segmentation_boxes(view)
         assert set(boxes) == {TASKS[task].object_name, ROBOT_NAME}
+        task_box = boxes[TASKS[task].object_name]
+        assert 0.0 < task_box[0] < task_box[2] < 1.0 and 0.0 < task_box[1] < task_box[3] < 1.0, "object cut off"
         for name, box in boxes.items():
             assert 0.0 <= box[0] < box[2] <= 1.0 and 0.0 <= box[1] < box[3] <= 1.0, (view, name, box)
             assert masks[name] is not None, f"{name} not visible in {view}"

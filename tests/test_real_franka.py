@@ -10,6 +10,7 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 from PIL import Image
 
+from lerobot_oci.cli import main as cli_main
 from lerobot_oci.data.real_franka import (
     ACTION_NAMES,
     STATE_NAMES,
@@ -18,7 +19,6 @@ from lerobot_oci.data.real_franka import (
     convert_real_franka,
     load_raw_episode,
     load_real_franka_tasks,
-    main,
     write_raw_episode,
 )
 
@@ -269,14 +269,17 @@ def test_cli_exit_codes(tmp_path, capsys):
     _record(raw / "good", n=5)
     _record(raw / "bad", n=5, gripper_width=np.zeros(3))
     out = tmp_path / "lerobot"
-    assert main(["--raw", str(raw), "--root", str(out), "--repo-id", REPO_ID, "--no-videos"]) == 0
+    assert (
+        cli_main(["convert-real-franka", "--raw", str(raw), "--root", str(out), "--repo-id", REPO_ID, "--no-videos"])
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "converted 1 of 2 episodes" in printed and "bad: stream lengths differ" in printed
     assert LeRobotDataset(REPO_ID, root=out).meta.image_keys == ["observation.images.front", "observation.images.wrist"]
 
-    assert main(["--raw", str(raw / "bad"), "--root", str(tmp_path / "other")]) == 1
+    assert cli_main(["convert-real-franka", "--raw", str(raw / "bad"), "--root", str(tmp_path / "other")]) == 1
     assert "no episode of" in capsys.readouterr().err
-    assert main(["--raw", str(tmp_path / "nowhere"), "--root", str(tmp_path / "other")]) == 1
+    assert cli_main(["convert-real-franka", "--raw", str(tmp_path / "nowhere"), "--root", str(tmp_path / "other")]) == 1
 
 
 def test_write_raw_episode_refuses_bad_frames_and_overwrites(tmp_path):

@@ -410,15 +410,3 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(report.summary())
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="convert-real-franka", description="Convert real-Franka recordings into a LeRobot v3 dataset."
-    )
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

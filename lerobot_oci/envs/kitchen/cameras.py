@@ -19,7 +19,7 @@ class CameraView:
 
 CAMERA_VIEWS: dict[str, CameraView] = {
     "left": CameraView(azimuth=60.0, elevation=-30.0, distance=2.6, lookat=(-0.45, 0.55, 2.1)),
-    "right": CameraView(azimuth=120.0, elevation=-30.0, distance=2.4, lookat=(-0.35, 0.6, 2.1)),
+    "right": CameraView(azimuth=105.0, elevation=-30.0, distance=2.8, lookat=(-0.1, 0.6, 2.2)),
 }
 
 

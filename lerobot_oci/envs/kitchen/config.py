@@ -24,7 +24,8 @@ ARM_JOINTS = 9
 @dataclass
 class KitchenEnvConfig(EnvConfig):
     """`task`: one of the five task names or `all` (the task is drawn per episode); `camera_views`: which of the
-    named views to render; `layout_noise`: how far (metres, ± in x and y) the kitchen moves per episode."""
+    named views to render; `layout_noise`: how far (metres) the kitchen moves per episode (to the right or towards
+    the robot; to the left or away by at most 2 cm, the arm's reach)."""
 
     task: str = "microwave"
     fps: int = KITCHEN_FPS

@@ -28,9 +28,10 @@ START_BACKOFF = 0.08
 START_NOISE = 0.03
 ENV_STATE_DIM = 30 + 3
 START_CENTRING = 0.05
-# The hinged door's handle is at the edge of the arm's reach: the kitchen may come closer by `layout_noise` but
-# move away by at most this (metres).
+# The hinged door's handle and the opened microwave door are at the edge of the arm's reach: the kitchen moves
+# by up to `layout_noise` towards the robot and to its right, but by at most these (metres) away and to the left.
 LAYOUT_MAX_FARTHER = 0.02
+LAYOUT_MAX_LEFT = 0.02
 
 
 class FrankaKitchenEnv(gym.Env):
@@ -108,10 +109,9 @@ class FrankaKitchenEnv(gym.Env):
         self._robot.reset(seed=int(self.np_random.integers(2**31)))
         options = options or {}
         self.current_task = resolve_tasks(options["task"])[0] if "task" in options else self._draw_task()
-        farther = min(self.layout_noise, LAYOUT_MAX_FARTHER)
-        self._place_kitchen(
-            self.np_random.uniform([-self.layout_noise, -self.layout_noise], [self.layout_noise, farther])
-        )
+        noise = self.layout_noise
+        low = [-min(noise, LAYOUT_MAX_LEFT), -noise]
+        self._place_kitchen(self.np_random.uniform(low, [noise, min(noise, LAYOUT_MAX_FARTHER)]))
         self._place_arm()
         self._steps = 0
         obs = self._observation(self._robot._get_obs())
@@ -173,7 +173,7 @@ class FrankaKitchenEnv(gym.Env):
         the drawn point from there, so every start lies on the same, well-conditioned IK branch."""
         task = self.current_task
         handle, rotation = grasp_pose(self.model, self.data, task)
-        centre = handle - (task.approach_distance + START_BACKOFF) * rotation[:, 2] + task.start_offset
+        centre = handle - (task.approach_distance + START_BACKOFF) * rotation[:, 2]
         q_centre = self.kinematics.solve(self.data, centre, rotation, iterations=400, centre_gain=START_CENTRING)
         target = centre + self.np_random.uniform(-1, 1, 3) * self.start_noise
         q = self.kinematics.solve(self.data, target, rotation, q_start=q_centre)

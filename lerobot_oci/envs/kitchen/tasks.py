@@ -11,7 +11,11 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class KitchenTask:
-    """One task: the joint that must move, the handle the gripper holds, and the objects an instruction names."""
+    """One task: the joint that must move, the handle the gripper holds, and the objects an instruction names.
+
+    The gripper grasps at `grasp_offset` (in the handle site's frame) from the handle, turned by `approach_yaw`
+    and `approach_pitch` (radians) from pointing straight ahead, after a straight approach of `approach_distance`
+    metres; these keep the arm clear of its joint limits and of the neighbouring objects."""
 
     name: str
     instruction: str
@@ -24,7 +28,6 @@ class KitchenTask:
     approach_yaw: float = 0.0
     approach_pitch: float = 0.0
     approach_distance: float = 0.06
-    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     grasp_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def is_success(self, joint_position: float) -> bool:
@@ -87,7 +90,7 @@ TASKS: dict[str, KitchenTask] = {
             success_threshold=-0.70,
             object_name="microwave",
             object_bodies=("microwave",),
-            max_episode_steps=60,
+            max_episode_steps=70,
             approach_yaw=0.3,
             approach_pitch=-0.3,
             grasp_offset=(0.0, 0.0, 0.05),
