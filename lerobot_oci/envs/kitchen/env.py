@@ -26,6 +26,7 @@ KITCHEN_ROOT_BODY = "desk"
 KETTLE_JOINT = "kettle"
 START_BACKOFF = 0.08
 START_NOISE = 0.03
+# `environment_state`: the full qpos (30) and the kitchen's offset (3), enough to re-project every box.
 ENV_STATE_DIM = 30 + 3
 START_CENTRING = 0.05
 # The hinged door's handle and the opened microwave door are at the edge of the arm's reach: the kitchen moves
@@ -52,13 +53,13 @@ class FrankaKitchenEnv(gym.Env):
         from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv
 
         self.tasks = resolve_tasks(task)
-        self.task_spec = task
         self.view_names = resolve_camera_views(camera_views)
         if layout_noise < 0 or start_noise < 0:
             raise ValueError("layout_noise and start_noise are distances in metres and cannot be negative")
         self.layout_noise, self.start_noise = float(layout_noise), float(start_noise)
         self.image_size = int(image_size)
         self.render_mode = render_mode
+        # gymnasium-robotics' env only builds the robot-in-kitchen model and its start state; tasks are ours.
         self._kitchen = KitchenEnv(tasks_to_complete=["microwave"])
         self._robot = self._kitchen.robot_env
         self.model, self.data = self._robot.model, self._robot.data
