@@ -6,6 +6,8 @@ their direction relative to the robot, and the MLLM embedding the Feature Reuse 
 
     Pick up the polar bear [0.396, 0.682, 0.516, 0.786] to the blue box [0.641, 0.302, 1.000, 0.646].
     The polar bear is on the bottom of the robotic arm [0.052, 0.000, 0.552, 0.342]. ...
+
+and `from_text` reads such text (or an MLLM's looser wording of it) back, refusing what is malformed.
 """
 
 from __future__ import annotations
@@ -37,6 +39,18 @@ class InstructionFormatError(ValueError):
     """An instruction, box or direction that does not follow the OCI format."""
 
 
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_BOX = rf"\[\s*{_NUMBER}\s*(?:,\s*{_NUMBER}\s*){{3}}\]"
+_DIRECTION_SENTENCE = re.compile(
+    rf"\s*The (?P<name>[^.\[\]]+?) is (?:on|to|at) the (?P<direction>[a-z _-]+?)(?: side)? of the "
+    rf"{ROBOT_NAME}(?:\s*(?P<robot>{_BOX}))?\s*\.",
+    flags=re.IGNORECASE,
+)
+_AT_SENTENCE = re.compile(rf"\s*The (?P<name>[^.\[\]]+?) is at (?P<box>{_BOX})\s*\.", flags=re.IGNORECASE)
+# Looser wordings an MLLM may use for the paper's eight directions.
+_DIRECTION_SYNONYMS = {"lower": "bottom", "below": "bottom", "above": "top", "up": "top"}
+
+
 def validate_box(box: tuple[float, ...] | list[float]) -> Box:
     """Return `box` as a float 4-tuple, or raise if it is not a normalised `[xmin, ymin, xmax, ymax]`."""
     values = tuple(float(v) for v in box)
@@ -48,6 +62,21 @@ def validate_box(box: tuple[float, ...] | list[float]) -> Box:
     if xmin > xmax or ymin > ymax:
         raise InstructionFormatError(f"box is inverted (min > max): {list(values)}")
     return values  # type: ignore[return-value]
+
+
+def parse_box(text: str) -> Box:
+    """`[xmin, ymin, xmax, ymax]` with any number of decimals, validated like every other box."""
+    numbers = re.findall(_NUMBER, text)
+    return validate_box([float(n) for n in numbers])
+
+
+def normalise_direction(words: str) -> str:
+    """The paper's direction for an MLLM's wording ("upper left", "lower-right", "left side")."""
+    parts = [_DIRECTION_SYNONYMS.get(part, part) for part in re.split(r"[\s_-]+", words.strip().lower()) if part]
+    direction = "-".join(parts)
+    if direction not in DIRECTIONS:
+        raise InstructionFormatError(f"unknown direction {words!r}; expected one of {', '.join(DIRECTIONS)}")
+    return direction
 
 
 def format_box(box: Box) -> str:
@@ -160,6 +189,42 @@ class AugmentedInstruction:
         ]
         return cls(instruction, objects, robot_box, embedding)
 
+    @classmethod
+    def from_text(cls, text: str) -> AugmentedInstruction:
+        """Read an augmented instruction (the paper's form, or an MLLM's looser one) back into data.
+
+        Objects come from the direction sentences ("The X is on the D of the robotic arm [box]."); each one's
+        box is the one right after its name in the instruction, or in "The X is at [box].". Text with no
+        direction sentence is a plain instruction. Boxes out of [0, 1], inverted boxes, unknown directions,
+        objects without a box and text with no instruction left raise `InstructionFormatError`.
+        """
+        if not isinstance(text, str) or not text.strip():
+            raise InstructionFormatError("the augmented instruction is empty")
+        directions = list(_DIRECTION_SENTENCE.finditer(text))
+        if not directions:
+            return cls.plain(text.strip())
+        robot_boxes = {parse_box(m["robot"]) for m in directions if m["robot"]}
+        if len(robot_boxes) != 1:
+            raise InstructionFormatError(f"expected one box for the {ROBOT_NAME}, found {len(robot_boxes)}")
+        body = _DIRECTION_SENTENCE.sub("", text)
+        at_boxes = {m["name"].strip().lower(): parse_box(m["box"]) for m in _AT_SENTENCE.finditer(body)}
+        body = _AT_SENTENCE.sub("", body)
+        objects = []
+        for match in directions:
+            name = match["name"].strip()
+            inline = re.search(rf"{re.escape(name)}\s*(?P<box>{_BOX})", body, flags=re.IGNORECASE)
+            if inline:
+                box = parse_box(inline["box"])
+            elif name.lower() in at_boxes:
+                box = at_boxes[name.lower()]
+            else:
+                raise InstructionFormatError(f"no box for {name!r} in {text!r}")
+            objects.append(GroundedObject(name, box, normalise_direction(match["direction"])))
+        instruction = re.sub(rf"\s*{_BOX}", "", body).strip()
+        if not re.search(r"\w", instruction):
+            raise InstructionFormatError(f"no instruction left in {text!r} once the positions are read")
+        return cls(instruction, objects, robot_boxes.pop())
+
     def to_text(self, use_absolute_position: bool = True, use_relative_position: bool = True) -> str:
         """Write the paper's augmented instruction; the flags drop the boxes or the direction sentences.
 
@@ -172,7 +237,7 @@ class AugmentedInstruction:
             match = re.search(re.escape(obj.name), text, flags=re.IGNORECASE) if use_absolute_position else None
             if match:
                 text = f"{text[: match.end()]} {format_box(obj.box)}{text[match.end() :]}"
-            elif use_absolute_position and not use_relative_position:
+            elif use_absolute_position:
                 sentences.append(f"The {obj.name} is at {format_box(obj.box)}.")
         if use_relative_position and self.objects:
             robot = ROBOT_NAME + (f" {format_box(self.robot_box)}" if use_absolute_position else "")
