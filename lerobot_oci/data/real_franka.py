@@ -41,7 +41,7 @@ from lerobot.datasets import LeRobotDataset
 from PIL import Image, UnidentifiedImageError
 from tqdm import tqdm
 
-from lerobot_oci.data.features import camera_feature, vector_feature
+from lerobot_oci.data.features import add_episode, camera_feature, vector_feature
 
 CAMERAS = ("front", "wrist")
 N_JOINTS = 7
@@ -322,14 +322,10 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def _add_episode(dataset: LeRobotDataset, episode: RawEpisode) -> None:
-    state = episode.state
-    for index in range(len(episode)):
-        frame = {f"observation.images.{camera}": _read_rgb(paths[index]) for camera, paths in episode.frames.items()}
-        frame["observation.state"] = state[index]
-        frame["action"] = episode.actions[index]
-        frame["task"] = episode.instruction
-        dataset.add_frame(frame)
-    dataset.save_episode()
+    def images_at(index: int) -> dict[str, np.ndarray]:
+        return {camera: _read_rgb(paths[index]) for camera, paths in episode.frames.items()}
+
+    add_episode(dataset, episode.instruction, episode.state, episode.actions, images_at)
 
 
 def convert_real_franka(

@@ -22,7 +22,7 @@ import numpy as np
 from lerobot.datasets import LeRobotDataset
 from tqdm import tqdm
 
-from lerobot_oci.data.features import camera_feature, vector_feature
+from lerobot_oci.data.features import add_episode, camera_feature, vector_feature
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
 from lerobot_oci.envs.kitchen.config import KITCHEN_FPS
 from lerobot_oci.envs.kitchen.tasks import resolve_tasks
@@ -46,6 +46,9 @@ class Episode:
     kitchen_offset: list[float]
     first_state: list[float]
     first_boxes: dict[str, dict[str, list[float]]]
+
+    def images_at(self, index: int) -> dict[str, np.ndarray]:
+        return {view: images[index] for view, images in self.frames.items()}
 
 
 @dataclass
@@ -125,16 +128,6 @@ def kitchen_features(views: list[str], image_size: int, use_videos: bool = True)
     return features
 
 
-def _write_episode(dataset: LeRobotDataset, episode: Episode) -> None:
-    for index in range(len(episode.actions)):
-        frame = {f"observation.images.{view}": images[index] for view, images in episode.frames.items()}
-        frame["observation.state"] = episode.states[index]
-        frame["action"] = episode.actions[index]
-        frame["task"] = episode.instruction
-        dataset.add_frame(frame)
-    dataset.save_episode()
-
-
 def record_kitchen(
     root: str | Path,
     tasks: str = "all",
@@ -206,7 +199,7 @@ def record_kitchen(
                 while all(ready[t] for t in task_list):
                     for task in task_list:
                         episode = ready[task].popleft()
-                        _write_episode(dataset, episode)
+                        add_episode(dataset, episode.instruction, episode.states, episode.actions, episode.images_at)
                         report.kept[task] += 1
                         report.episodes.append(_episode_record(len(report.episodes), episode))
                         progress.update()
