@@ -65,6 +65,8 @@ class FrankaKitchenEnv(gym.Env):
         self.model, self.data = self._robot.model, self._robot.data
         make_fast(self.model, self.image_size, self.image_size)
         self._cameras: dict[str, SceneCamera] = {}
+        self._task_geoms = {task.name: subtree_geoms(self.model, task.object_bodies) for task in self.tasks}
+        self._robot_geoms = subtree_geoms(self.model, ROBOT_BODIES)
         self.kinematics = ArmKinematics(self.model)
         self._init_qpos = np.array(self._robot.init_qpos, copy=True)
         self._kitchen_home = self.model.body(KITCHEN_ROOT_BODY).pos.copy()
@@ -132,21 +134,13 @@ class FrankaKitchenEnv(gym.Env):
     def object_boxes(self, view: str) -> dict[str, np.ndarray]:
         """Ground-truth boxes in `view` of the task's object and of the robot arm, keyed by their names."""
         camera = self._camera(view)
-        return {
-            self.current_task.object_name: camera.geom_box(
-                self.model, self.data, self._geoms(self.current_task.object_bodies)
-            ),
-            ROBOT_NAME: camera.geom_box(self.model, self.data, self._geoms(ROBOT_BODIES)),
-        }
+        return {name: camera.geom_box(self.model, self.data, geoms) for name, geoms in self._boxed_geoms().items()}
 
     def segmentation_boxes(self, view: str) -> dict[str, np.ndarray | None]:
         """The same boxes read from a segmentation render (occlusion-aware), to check the projection against."""
         camera = self._camera(view)
         seg = camera.segmentation(self.data)
-        return {
-            self.current_task.object_name: camera.mask_box(seg, self._geoms(self.current_task.object_bodies)),
-            ROBOT_NAME: camera.mask_box(seg, self._geoms(ROBOT_BODIES)),
-        }
+        return {name: camera.mask_box(seg, geoms) for name, geoms in self._boxed_geoms().items()}
 
     def close(self) -> None:
         for camera in self._cameras.values():
@@ -197,5 +191,6 @@ class FrankaKitchenEnv(gym.Env):
             self._cameras[name] = SceneCamera(self.model, CAMERA_VIEWS[name], self.image_size, self.image_size)
         return self._cameras[name]
 
-    def _geoms(self, bodies: tuple[str, ...]) -> np.ndarray:
-        return subtree_geoms(self.model, bodies)
+    def _boxed_geoms(self) -> dict[str, np.ndarray]:
+        """The geoms of this episode's task object and of the robot arm, by name."""
+        return {self.current_task.object_name: self._task_geoms[self.current_task.name], ROBOT_NAME: self._robot_geoms}
