@@ -9,11 +9,17 @@ from types import ModuleType
 
 
 def _commands() -> dict[str, tuple[str, ModuleType]]:
-    from lerobot_oci.data import real_franka, record_kitchen
+    from lerobot_oci import annotations, show
+    from lerobot_oci.data import real_franka, record_kitchen, tuning
+    from lerobot_oci.mllm import finetune
 
     return {
+        "annotate": ("run the MLLM once per episode of a dataset and store its answers", annotations),
         "record-kitchen": ("record scripted-expert Kitchen demonstrations as a LeRobot dataset", record_kitchen),
         "convert-real-franka": ("convert raw real-Franka recordings into a LeRobot dataset", real_franka),
+        "show": ("draw an episode's first frame with its grounded boxes and augmented instruction", show),
+        "make-tuning-data": ("render Kitchen scenes into the MLLM's referring and rewrite tuning sets", tuning),
+        "finetune-mllm": ("fine-tune a transformers MLLM backend on the tuning sets (projector or LoRA)", finetune),
     }
 
 
@@ -22,7 +28,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
     subparsers = parser.add_subparsers(dest="command", required=True)
     runners = {}
     for name, (help_text, module) in _commands().items():
-        module.add_arguments(subparsers.add_parser(name, help=help_text, description=module.__doc__))
+        if getattr(module, "TAKES_DRACCUS_FLAGS", False):
+            subparsers.add_parser(name, help=help_text, add_help=False).set_defaults(draccus_flags=True)
+        else:
+            module.add_arguments(subparsers.add_parser(name, help=help_text, description=module.__doc__))
         runners[name] = module.run
     return parser, runners
 
@@ -30,5 +39,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     parser, runners = build_parser()
-    args = parser.parse_args(argv)
+    args, flags = parser.parse_known_args(argv)
+    if getattr(args, "draccus_flags", False):
+        args.flags = flags
+    elif flags:
+        parser.error(f"unrecognized arguments: {' '.join(flags)}")
     return runners[args.command](args)

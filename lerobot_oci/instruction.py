@@ -220,10 +220,28 @@ class AugmentedInstruction:
             else:
                 raise InstructionFormatError(f"no box for {name!r} in {text!r}")
             objects.append(GroundedObject(name, box, normalise_direction(match["direction"])))
-        instruction = re.sub(rf"\s*{_BOX}", "", body).strip()
+        # `to_text` ends the user's words with a full stop before its sentences; that stop is not theirs.
+        instruction = re.sub(rf"\s*{_BOX}", "", body).strip().removesuffix(".").rstrip()
         if not re.search(r"\w", instruction):
             raise InstructionFormatError(f"no instruction left in {text!r} once the positions are read")
         return cls(instruction, objects, robot_boxes.pop())
+
+    def to_record(self) -> dict:
+        """The instruction, objects and robot box as JSON-ready data (the embedding is stored apart)."""
+        return {
+            "instruction": self.instruction,
+            "objects": [{"name": o.name, "box": list(o.box), "direction": o.direction} for o in self.objects],
+            "robot_box": None if self.robot_box is None else list(self.robot_box),
+        }
+
+    @classmethod
+    def from_record(cls, record: dict, embedding: np.ndarray | None = None) -> AugmentedInstruction:
+        """Rebuild from `to_record`'s data, validating every box and direction again."""
+        try:
+            objects = [GroundedObject(o["name"], tuple(o["box"]), o["direction"]) for o in record["objects"]]
+            return cls(record["instruction"], objects, record["robot_box"], embedding)
+        except (KeyError, TypeError) as error:
+            raise InstructionFormatError(f"not an augmented-instruction record ({error!r}): {record}") from None
 
     def to_text(self, use_absolute_position: bool = True, use_relative_position: bool = True) -> str:
         """Write the paper's augmented instruction; the flags drop the boxes or the direction sentences.

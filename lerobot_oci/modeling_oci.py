@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from lerobot_oci.configuration_oci import OCIConfig
 from lerobot_oci.encoders import ImageEncoder, TextEncoder
+from lerobot_oci.episodes import start_rollout
 from lerobot_oci.feature_reuse import CrossAttentionBlock, FeatureReuse
 
 OBS_MLLM_EMBEDDING = "observation.mllm_embedding"
@@ -100,7 +101,9 @@ class OCIPolicy(PreTrainedPolicy):
         return groups
 
     def reset(self) -> None:
-        """Start a new episode: empty the action queue and the per-episode text-feature cache."""
+        """Start a new episode: empty the action queue and the per-episode text-feature cache, and tell the
+        preprocessor (through the rollout clock) to ask the MLLM again at the next frame."""
+        start_rollout()
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self.text_encoder.clear_cache()
 

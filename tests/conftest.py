@@ -160,3 +160,18 @@ def tiny_train_args(
         f"--output_dir={output}",
         "--wandb.enable=false",
     ]
+
+
+KITCHEN_DEMO_TASKS = ["light_switch", "bottom_burner"]
+
+
+@pytest.fixture(scope="session")
+def kitchen_demos(tmp_path_factory) -> Path:
+    """Two expert demonstrations of two tasks at 32 px, recorded by the CLI on both cores (read-only: copy it
+    before writing annotations)."""
+    from lerobot_oci.cli import main as cli_main
+
+    root = tmp_path_factory.mktemp("kitchen") / "demos"
+    argv = ["record-kitchen", "--tasks", ",".join(KITCHEN_DEMO_TASKS), "--episodes-per-task", "2", "--root", str(root)]
+    assert cli_main([*argv, "--image-size", "32", "--workers", "2"]) == 0
+    return root

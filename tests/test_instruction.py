@@ -109,7 +109,7 @@ def test_unknown_direction_and_empty_instruction_are_refused():
 
 def test_parser_reads_the_papers_example_back():
     parsed = AugmentedInstruction.from_text(PAPER_TEXT)
-    assert parsed.instruction == "Pick up the polar bear to the blue box."
+    assert parsed.instruction == "Pick up the polar bear to the blue box", "the stop before the sentences is ours"
     assert [(o.name, o.box, o.direction) for o in parsed.objects] == [
         ("polar bear", (0.396, 0.682, 0.516, 0.786), "bottom"),
         ("blue box", (0.641, 0.302, 1.0, 0.646), "right"),
@@ -154,7 +154,7 @@ def test_parser_accepts_an_mllms_looser_answer():
     )
     parsed = AugmentedInstruction.from_text(answer)
     assert parsed.objects == [GroundedObject("microwave door", (0.1, 0.45, 0.52, 0.8), "bottom-left")]
-    assert parsed.robot_box == (0.58, 0.5, 1.0, 0.77) and parsed.instruction == "open the microwave door."
+    assert parsed.robot_box == (0.58, 0.5, 1.0, 0.77) and parsed.instruction == "open the microwave door"
 
 
 def test_text_without_positions_is_a_plain_instruction():

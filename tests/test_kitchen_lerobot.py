@@ -3,30 +3,24 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import KITCHEN_DEMO_TASKS as TASK_NAMES
 from conftest import tiny_train_args
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_oci.cli import main as cli_main
+from lerobot_oci.annotations import ANNOTATIONS_DIR, read_first_environment_states
 from lerobot_oci.data.record_kitchen import RECORDING_FILE, record_kitchen
+from lerobot_oci.envs.kitchen.state import KitchenSceneState
 from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
+from lerobot_oci.instruction import AugmentedInstruction
 
 BIN = Path(sys.executable).parent
-TASK_NAMES = ["light_switch", "bottom_burner"]
-
-
-@pytest.fixture(scope="module")
-def kitchen_demos(tmp_path_factory) -> Path:
-    """Two expert demonstrations of two tasks at 32 px, recorded by the CLI on both cores."""
-    root = tmp_path_factory.mktemp("kitchen") / "demos"
-    argv = ["record-kitchen", "--tasks", ",".join(TASK_NAMES), "--episodes-per-task", "2", "--root", str(root)]
-    assert cli_main([*argv, "--image-size", "32", "--workers", "2"]) == 0
-    return root
 
 
 def test_recorded_dataset_reloads_offline_with_its_features(kitchen_demos):
@@ -49,11 +43,12 @@ def test_recorded_dataset_reloads_offline_with_its_features(kitchen_demos):
 
 def test_recording_keeps_seeds_and_first_frame_boxes(kitchen_demos):
     recording = json.loads((kitchen_demos / RECORDING_FILE).read_text())
+    first_states = read_first_environment_states(kitchen_demos)
     episodes = recording["episodes"]
     assert [e["task"] for e in episodes] == TASK_NAMES * 2
     assert len({e["seed"] for e in episodes}) == 4
     for episode in episodes:
-        assert len(episode["first_state"]) == 33
+        assert KitchenSceneState.from_vector(first_states[episode["episode_index"]]).task == episode["task"]
         for view in ("left", "right"):
             boxes = episode["first_boxes"][view]
             assert set(boxes) == {TASKS[episode["task"]].object_name, ROBOT_NAME}
@@ -99,3 +94,37 @@ def test_stock_lerobot_eval_runs_a_trained_oci_checkpoint_on_kitchen(kitchen_dem
     overall = info["overall"]
     assert overall["n_episodes"] == 2
     assert overall["pc_success"] == 0.0, "four steps cannot turn the light switch on"
+
+
+@pytest.mark.slow
+def test_sim_augmented_policy_asks_the_mllm_once_per_episode_in_stock_lerobot_eval(kitchen_demos, tmp_path, tiny_bert):
+    """`lerobot-train` annotates the dataset first (no MLLM call per batch); `lerobot-eval` over 4 episodes in
+    batches of 2 asks the backend exactly 4 times, each logged as one `OCI augment:` line."""
+    demos = tmp_path / "demos"
+    shutil.copytree(kitchen_demos, demos)
+    train = tmp_path / "train"
+    args = tiny_train_args(demos, tiny_bert, train, steps=2, batch_size=4, repo_id="local/kitchen")
+    args += ["--policy.augment_instruction=true", "--policy.mllm.backend=sim"]
+    trained = subprocess.run([str(BIN / "lerobot-train"), *args], capture_output=True, text=True)
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    assert (demos / ANNOTATIONS_DIR / "sim" / "info.json").exists()
+    assert "OCI augment:" not in trained.stdout + trained.stderr, "training reads annotations, never the MLLM"
+    command = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={train / 'checkpoints' / 'last' / 'pretrained_model'}",
+        "--policy.device=cpu",
+        "--env.type=kitchen",
+        "--env.task=all",
+        "--env.image_size=32",
+        "--env.episode_length=3",
+        "--eval.n_episodes=4",
+        "--eval.batch_size=2",
+        "--eval.use_async_envs=false",
+        f"--output_dir={tmp_path / 'eval'}",
+    ]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    calls = [line for line in (result.stdout + result.stderr).splitlines() if "OCI augment:" in line]
+    assert len(calls) == 4, calls
+    parsed = [AugmentedInstruction.from_text(line.split("): ", 1)[1]) for line in calls]
+    assert all(p.instruction in {t.instruction for t in TASKS.values()} and p.objects for p in parsed), calls

@@ -94,7 +94,7 @@ def test_accelerate_launch_trains_on_two_processes(tmp_path, tiny_t5):
     command = [
         str(BIN / "accelerate"),
         "launch",
-        "--cpu",
+        "--multi_gpu",  # with no CUDA this starts two CPU processes (torchrun); `--cpu` would start one
         "--num_processes=2",
         "--num_machines=1",
         "--mixed_precision=no",

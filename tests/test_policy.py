@@ -171,17 +171,21 @@ def test_model_card_describes_the_oci_checkpoint(tiny_t5):
 def test_backends_that_look_at_the_frame_get_each_samples_images(tiny_t5, monkeypatch):
     """The instruction step hands a backend every camera of its own sample, as HWC uint8."""
     from lerobot_oci.instruction import AugmentedInstruction
+    from lerobot_oci.mllm import BACKENDS, MLLMConfig
     from lerobot_oci.mllm.none import PlainInstructionBackend
 
     seen = []
 
-    def augment(self, images, instruction):
-        seen.append({name: image.copy() for name, image in images.items()})
-        return AugmentedInstruction.plain(instruction)
+    class Recording(PlainInstructionBackend):
+        name = "recording"
+        needs_images = True
 
-    monkeypatch.setattr(PlainInstructionBackend, "needs_images", True)
-    monkeypatch.setattr(PlainInstructionBackend, "augment", augment)
-    _, preprocessor, _ = _policy(tiny_t5)
+        def augment(self, images, instruction, environment_state=None):
+            seen.append({name: image.copy() for name, image in images.items()})
+            return AugmentedInstruction.plain(instruction)
+
+    monkeypatch.setitem(BACKENDS, "recording", Recording)
+    _, preprocessor, _ = _policy(tiny_t5, augment_instruction=True, mllm=MLLMConfig(backend="recording"))
     batch = raw_batch()
     preprocessor(dict(batch))
     assert [sorted(images) for images in seen] == [["left", "right"], ["left", "right"]]

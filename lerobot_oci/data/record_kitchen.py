@@ -3,8 +3,9 @@
 Only strictly successful episodes are kept (rejection sampling over seeds). Episodes are written round-robin
 over the tasks (episode `r * n_tasks + t` is the r-th demonstration of task t), so LeRobot's
 `--dataset.episodes='[0, ..., 10 * n_tasks - 1]'` selects the first 10 demonstrations of every task. Beside
-LeRobot's own metadata, `meta/kitchen_recording.json` keeps, per episode, its task, seed, kitchen offset,
-first-frame simulator state and the first frame's ground-truth boxes in every view, for MLLM labels.
+LeRobot's own metadata, `meta/kitchen_recording.json` keeps, per episode, its task, seed, kitchen offset and
+the first frame's ground-truth boxes in every view (for MLLM labels), and `meta/first_environment_states.json`
+the first frame's `environment_state` (what the `sim` backend annotates from).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from lerobot.datasets import LeRobotDataset
 from tqdm import tqdm
 
+from lerobot_oci.annotations import write_first_environment_states
 from lerobot_oci.data.features import add_episode, camera_feature, vector_feature
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
 from lerobot_oci.envs.kitchen.config import KITCHEN_FPS
@@ -44,7 +46,7 @@ class Episode:
     states: np.ndarray
     actions: np.ndarray
     kitchen_offset: list[float]
-    first_state: list[float]
+    first_environment_state: list[float]
     first_boxes: dict[str, dict[str, list[float]]]
 
     def images_at(self, index: int) -> dict[str, np.ndarray]:
@@ -97,7 +99,7 @@ def _record_one(job: tuple[str, int]) -> Episode | None:
 
     def keep(observation: dict, action: np.ndarray) -> None:
         if not first:
-            first["state"] = [float(x) for x in (*env.data.qpos, *env.kitchen_offset)]
+            first["state"] = [float(x) for x in observation["environment_state"]]
             first["boxes"] = {view: {k: v.tolist() for k, v in env.object_boxes(view).items()} for view in frames}
         for view, image in observation["pixels"].items():
             frames[view].append(image)
@@ -115,7 +117,7 @@ def _record_one(job: tuple[str, int]) -> Episode | None:
         states=np.stack(states).astype(np.float32),
         actions=np.stack(actions).astype(np.float32),
         kitchen_offset=[float(x) for x in env.kitchen_offset],
-        first_state=first["state"],
+        first_environment_state=first["state"],
         first_boxes=first["boxes"],
     )
 
@@ -174,6 +176,7 @@ def record_kitchen(
     report.attempts = dict.fromkeys(task_list, 0)
     report.kept = dict.fromkeys(task_list, 0)
     report.rejected_seeds = {task: [] for task in task_list}
+    first_states: dict[int, list[float]] = {}
     context = multiprocessing.get_context("spawn")
     progress = tqdm(total=episodes_per_task * len(task_list), desc="recording Kitchen demonstrations", unit="ep")
     try:
@@ -201,6 +204,7 @@ def record_kitchen(
                         episode = ready[task].popleft()
                         add_episode(dataset, episode.instruction, episode.states, episode.actions, episode.images_at)
                         report.kept[task] += 1
+                        first_states[len(report.episodes)] = episode.first_environment_state
                         report.episodes.append(_episode_record(len(report.episodes), episode))
                         progress.update()
                 progress.set_postfix(rejected=sum(len(s) for s in report.rejected_seeds.values()))
@@ -208,6 +212,7 @@ def record_kitchen(
         progress.close()
         dataset.finalize()
     (root / RECORDING_FILE).write_text(json.dumps(asdict(report), indent=1))
+    write_first_environment_states(root, first_states)
     return report
 
 
@@ -219,7 +224,6 @@ def _episode_record(index: int, episode: Episode) -> dict:
         "seed": episode.seed,
         "length": len(episode.actions),
         "kitchen_offset": episode.kitchen_offset,
-        "first_state": episode.first_state,
         "first_boxes": episode.first_boxes,
     }
 

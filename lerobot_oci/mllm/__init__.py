@@ -1,14 +1,52 @@
-"""Position-aware MLLM backends behind one interface, built by name from `MLLMConfig`."""
+"""Position-aware MLLM backends behind one interface, built by name from `MLLMConfig`.
+
+Each factory imports its backend's module only when that backend is asked for, so choosing `none` or
+`sim` never imports a vision-language model.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
 from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig
-from lerobot_oci.mllm.none import PlainInstructionBackend
+
+
+def _none(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.none import PlainInstructionBackend
+
+    return PlainInstructionBackend(config)
+
+
+def _sim(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.sim import SimulatorBackend
+
+    return SimulatorBackend(config)
+
+
+def _florence2(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.florence2 import Florence2Backend
+
+    return Florence2Backend(config)
+
+
+def _qwen2_5_vl(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.qwen2_5_vl import Qwen25VLBackend
+
+    return Qwen25VLBackend(config)
+
+
+def _llava(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.llava import LlavaBackend
+
+    return LlavaBackend(config)
+
 
 BACKENDS: dict[str, Callable[[MLLMConfig], MLLMBackend]] = {
-    "none": lambda cfg: PlainInstructionBackend(),
+    "none": _none,
+    "sim": _sim,
+    "florence2": _florence2,
+    "qwen2_5_vl": _qwen2_5_vl,
+    "llava": _llava,
 }
 
 

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
+import hashlib
+import json
+from dataclasses import asdict, dataclass
 
 import numpy as np
+import torch
 
 from lerobot_oci.instruction import AugmentedInstruction
 
@@ -14,23 +17,56 @@ from lerobot_oci.instruction import AugmentedInstruction
 class MLLMConfig:
     """Which backend rewrites the instruction (`--policy.mllm.backend=...`) and how it is run.
 
-    `none` passes the user's instruction through unchanged and yields no embedding.
+    Args:
+        backend: `none` passes the user's instruction through unchanged (no embedding); `sim` reads the
+            boxes from the simulator's scene state (no embedding; Kitchen only).
+        model: Hub repo id or local folder of a learned backend's weights (None: the backend's default).
+        camera: the camera the MLLM looks at, as named in `observation.images.<camera>` (None: the first name
+            in alphabetical order, so annotation and rollout agree).
+        embedding_tokens: the final-layer hidden states are pooled to this many tokens for feature reuse.
+        max_new_tokens: generation budget of a learned backend's answer.
+        device: where a learned backend runs.
+        offload_after_episode_start: drop the backend's weights from memory once the episode's first frame
+            is augmented; they are loaded again at the next episode's first frame.
     """
 
     backend: str = "none"
+    model: str | None = None
+    camera: str | None = None
+    embedding_tokens: int = 8
+    max_new_tokens: int = 160
+    device: str = "cpu"
     offload_after_episode_start: bool = False
+
+    def __post_init__(self) -> None:
+        if self.embedding_tokens < 1:
+            raise ValueError(f"embedding_tokens must be at least 1, got {self.embedding_tokens}")
+
+    def fingerprint(self) -> dict:
+        """What decides a backend's answers: annotations made under another fingerprint are not reused."""
+        answer = asdict(self)
+        for runtime_only in ("device", "offload_after_episode_start"):
+            answer.pop(runtime_only)
+        return answer
+
+    def fingerprint_digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.fingerprint(), sort_keys=True).encode()).hexdigest()[:16]
 
 
 class MLLMBackend(abc.ABC):
     """Rewrites an instruction from the first frame of an episode.
 
     Backends know the instruction data model and nothing of the policy: they take the episode's first
-    images (HWC uint8 arrays, keyed by camera name) and the user's instruction.
+    images (HWC uint8 arrays, keyed by camera name), the user's instruction and, where the env provides it,
+    the simulator's `environment_state` at that frame (only the `sim` oracle reads it).
     """
 
     name: str
     needs_images: bool = True
     """False for backends that never look at the frame, so the preprocessor skips converting it."""
+
+    def __init__(self, config: MLLMConfig):
+        self.config = config
 
     @property
     @abc.abstractmethod
@@ -38,5 +74,28 @@ class MLLMBackend(abc.ABC):
         """Width of the final-layer embedding the backend returns, or None when it returns none."""
 
     @abc.abstractmethod
-    def augment(self, images: dict[str, np.ndarray], instruction: str) -> AugmentedInstruction:
+    def augment(
+        self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None
+    ) -> AugmentedInstruction:
         """Ground the objects `instruction` refers to in `images`."""
+
+    @abc.abstractmethod
+    def offload(self) -> None:
+        """Free the weights until the next `augment` loads them again."""
+
+    def camera_image(self, images: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
+        """The configured camera's image (or the alphabetically first camera's), with its name."""
+        if not images:
+            raise ValueError(f"the MLLM backend '{self.name}' needs a camera image, but the frame has none")
+        camera = self.config.camera or min(images)
+        if camera not in images:
+            raise ValueError(f"--policy.mllm.camera={camera!r} is not among the frame's cameras {sorted(images)}")
+        return camera, images[camera]
+
+
+def pool_tokens(hidden: torch.Tensor, n_tokens: int) -> np.ndarray:
+    """(T, D) final-layer states -> (n_tokens, D) float32, averaging contiguous spans of the sequence."""
+    if hidden.ndim != 2 or hidden.shape[0] == 0:
+        raise ValueError(f"expected (tokens, width) hidden states, got shape {tuple(hidden.shape)}")
+    pooled = torch.nn.functional.adaptive_avg_pool1d(hidden.float().T.unsqueeze(0), n_tokens)
+    return pooled[0].T.contiguous().cpu().numpy()

@@ -18,5 +18,10 @@ class PlainInstructionBackend(MLLMBackend):
     def embedding_dim(self) -> None:
         return None
 
-    def augment(self, images: dict[str, np.ndarray], instruction: str) -> AugmentedInstruction:
+    def augment(
+        self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None
+    ) -> AugmentedInstruction:
         return AugmentedInstruction.plain(instruction)
+
+    def offload(self) -> None:
+        """There are no weights to free."""

@@ -11,6 +11,7 @@ from functools import partial
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
@@ -60,10 +61,14 @@ class KitchenEnvConfig(EnvConfig):
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """One vector env for the configured task (or for `all`, each sub-env drawing its task per episode)."""
+        """One vector env for the configured task (or for `all`, each sub-env drawing its task per episode).
+
+        Sub-envs freeze once their episode ends (LeRobot's `FreezeAfterEpisodeEnd`), as LeRobot's own
+        benchmarks do: `lerobot-eval` steps a batch until its slowest episode ends, and a frozen sub-env neither
+        simulates nor starts an autoreset episode that would ask the MLLM again for nothing."""
         from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 
-        make_one = partial(FrankaKitchenEnv, **self.gym_kwargs)
+        make_one = freeze_after_episode_end(partial(FrankaKitchenEnv, **self.gym_kwargs))
         if use_async_envs and n_envs > 1:
             vec = gym.vector.AsyncVectorEnv(
                 [make_one] * n_envs, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP

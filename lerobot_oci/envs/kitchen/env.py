@@ -20,14 +20,13 @@ from lerobot_oci.envs.kitchen.cameras import CAMERA_VIEWS, resolve_camera_views
 from lerobot_oci.envs.kitchen.config import ARM_JOINTS, KITCHEN_FPS
 from lerobot_oci.envs.kitchen.kinematics import ArmKinematics, grasp_pose
 from lerobot_oci.envs.kitchen.scene import SceneCamera, make_fast, subtree_geoms
+from lerobot_oci.envs.kitchen.state import ENV_STATE_DIM, KitchenSceneState
 from lerobot_oci.envs.kitchen.tasks import ROBOT_BODIES, ROBOT_NAME, KitchenTask, resolve_tasks
 
 KITCHEN_ROOT_BODY = "desk"
 KETTLE_JOINT = "kettle"
 START_BACKOFF = 0.08
 START_NOISE = 0.03
-# `environment_state`: the full qpos (30) and the kitchen's offset (3), enough to re-project every box.
-ENV_STATE_DIM = 30 + 3
 START_CENTRING = 0.05
 # The hinged door's handle and the opened microwave door are at the edge of the arm's reach: the kitchen moves
 # by up to `layout_noise` towards the robot and to its right, but by at most these (metres) away and to the left.
@@ -136,11 +135,32 @@ class FrankaKitchenEnv(gym.Env):
         camera = self._camera(view)
         return {name: camera.geom_box(self.model, self.data, geoms) for name, geoms in self._boxed_geoms().items()}
 
+    def scene_boxes(self, view: str) -> dict[str, np.ndarray]:
+        """Boxes in `view` of every task object this env knows (not only this episode's) and of the robot arm:
+        what referring-detection data needs, distractors included."""
+        camera = self._camera(view)
+        geoms = {task.object_name: self._task_geoms[task.name] for task in self.tasks}
+        geoms[ROBOT_NAME] = self._robot_geoms
+        return {name: camera.geom_box(self.model, self.data, ids) for name, ids in geoms.items()}
+
     def segmentation_boxes(self, view: str) -> dict[str, np.ndarray | None]:
         """The same boxes read from a segmentation render (occlusion-aware), to check the projection against."""
         camera = self._camera(view)
         seg = camera.segmentation(self.data)
         return {name: camera.mask_box(seg, geoms) for name, geoms in self._boxed_geoms().items()}
+
+    def scene_state(self) -> KitchenSceneState:
+        """The simulator state the boxes follow from (what `environment_state` carries)."""
+        return KitchenSceneState(self.data.qpos.copy(), self.kitchen_offset.copy(), self.current_task.name)
+
+    def restore(self, state: KitchenSceneState) -> None:
+        """Put the scene (task, kitchen placement, every joint) into `state`, as at the frame it was read."""
+        if state.task not in self._task_geoms:
+            raise ValueError(f"this env was built for tasks {sorted(self._task_geoms)}, not {state.task!r}")
+        self.current_task = resolve_tasks(state.task)[0]
+        self._place_kitchen(state.kitchen_offset[:2])
+        self.data.qpos[:] = state.qpos
+        mujoco.mj_forward(self.model, self.data)
 
     def close(self) -> None:
         for camera in self._cameras.values():
@@ -180,7 +200,7 @@ class FrankaKitchenEnv(gym.Env):
         return {
             "pixels": {name: self._camera(name).render(self.data) for name in self.view_names},
             "agent_pos": robot_obs[:ARM_JOINTS].astype(np.float32),
-            "environment_state": np.concatenate([self.data.qpos, self.kitchen_offset]),
+            "environment_state": self.scene_state().to_vector(),
         }
 
     def _info(self, success: bool) -> dict[str, Any]:
