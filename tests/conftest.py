@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import time
 from pathlib import Path
 
 import pytest
@@ -175,3 +176,27 @@ def kitchen_demos(tmp_path_factory) -> Path:
     argv = ["record-kitchen", "--tasks", ",".join(KITCHEN_DEMO_TASKS), "--episodes-per-task", "2", "--root", str(root)]
     assert cli_main([*argv, "--image-size", "32", "--workers", "2"]) == 0
     return root
+
+
+def memorise(model: torch.nn.Module, inputs: dict, lr: float, seconds: float = 60.0) -> float:
+    """Train every parameter of a tiny model on one batch until its loss is below 0.05 (or time runs out);
+    the last loss. Proves a backend's training inputs and its generation agree."""
+    model.train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=lr)
+    start, loss = time.monotonic(), float("inf")
+    while loss > 0.05 and time.monotonic() - start < seconds:
+        step_loss = model(**inputs).loss
+        optimizer.zero_grad()
+        step_loss.backward()
+        optimizer.step()
+        loss = step_loss.item()
+    model.eval()
+    return loss
+
+
+def assert_only_alignment_trainable(backend) -> None:
+    """Projector-only tuning: some parameters train, every one inside the backend's alignment layers."""
+    trainable = {id(p) for p in backend.freeze_all_but_alignment()}
+    inside = {id(p) for module in backend.alignment_modules() for p in module.parameters()}
+    assert trainable and trainable <= inside
+    assert len(trainable) < len(list(backend.model.parameters()))

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import random
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import assert_only_alignment_trainable, memorise
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import (
     PreTrainedTokenizerFast,
@@ -245,14 +245,8 @@ def test_tuned_model_augments_end_to_end_and_reloads_after_offload(tiny_qwen, tm
     assert torch.equal(inputs["input_ids"][:, : prompt.shape[1]], prompt)
     assert (inputs["labels"][:, : prompt.shape[1]] == -100).all()
     assert (inputs["labels"][:, prompt.shape[1] :] != -100).all()
-    model = tuner.model.train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    start = time.monotonic()
-    while (loss := model(**inputs).loss).item() >= 0.05 and time.monotonic() - start < 60:
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    assert loss.item() < 0.05
+    model = tuner.model
+    assert memorise(model, inputs, lr=3e-3) < 0.05
     tuned = tmp_path / "tuned"
     model.save_pretrained(tuned)
     tuner.processor.save_pretrained(tuned)
@@ -282,13 +276,7 @@ def test_projector_only_and_lora_targets(tiny_qwen):
     backend = _backend(tiny_qwen)
     backend.load_weights()
     model = backend.model
-    model.requires_grad_(False)
-    for module in backend.alignment_modules():
-        module.requires_grad_(True)
-    trainable = {id(p) for p in model.parameters() if p.requires_grad}
-    inside = {id(p) for module in backend.alignment_modules() for p in module.parameters()}
-    assert trainable and trainable <= inside
-    assert len(trainable) < len(list(model.parameters()))
+    assert_only_alignment_trainable(backend)
 
     peft_model = get_peft_model(model, LoraConfig(target_modules=list(backend.lora_target_modules)))
     adapted = [name for name, module in peft_model.named_modules() if hasattr(module, "lora_A")]

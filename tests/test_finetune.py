@@ -7,6 +7,8 @@ import json
 
 import pytest
 import torch
+from test_backend_florence2 import save_tiny_florence2
+from test_backend_llava import save_tiny_llava
 from test_backend_qwen2_5_vl import save_tiny_qwen
 
 from lerobot_oci.cli import main as cli_main
@@ -27,23 +29,32 @@ def tiny_qwen(tmp_path_factory):
     return save_tiny_qwen(tmp_path_factory.mktemp("tiny_qwen_ft"))
 
 
-def _weights(folder) -> dict[str, torch.Tensor]:
-    backend = make_backend(MLLMConfig(backend="qwen2_5_vl", model=str(folder)))
-    backend.load_weights()
-    return {k: v.clone() for k, v in backend.model.state_dict().items()}
+def _weights(folder, backend: str = "qwen2_5_vl") -> dict[str, torch.Tensor]:
+    loaded = make_backend(MLLMConfig(backend=backend, model=str(folder)))
+    loaded.load_weights()
+    return {k: v.clone() for k, v in loaded.model.state_dict().items()}
 
 
-def test_projector_tuning_trains_the_alignment_layers_only(tiny_qwen, tuning_data, tmp_path):
+ALIGNMENT = {
+    "qwen2_5_vl": (save_tiny_qwen, ".visual.merger."),
+    "llava": (save_tiny_llava, ".multi_modal_projector."),
+    "florence2": (save_tiny_florence2, ".multi_modal_projector."),
+}
+
+
+@pytest.mark.parametrize("backend", sorted(ALIGNMENT))
+def test_projector_tuning_trains_the_alignment_layers_only(backend, tuning_data, tmp_path):
     torch.set_num_threads(1)
-    out = tmp_path / "tuned"
-    argv = ["finetune-mllm", f"--data={tuning_data}", f"--out={out}", "--mllm.backend=qwen2_5_vl",
-            f"--mllm.model={tiny_qwen}", "--settings.lr=1e-2", "--kinds=referring"]  # fmt: skip
+    save_tiny, alignment = ALIGNMENT[backend]
+    base, out = save_tiny(tmp_path / "base"), tmp_path / "tuned"
+    argv = ["finetune-mllm", f"--data={tuning_data}", f"--out={out}", f"--mllm.backend={backend}",
+            f"--mllm.model={base}", "--settings.lr=1e-2", "--kinds=referring"]  # fmt: skip
     assert cli_main(argv) == 0
-    before, after = _weights(tiny_qwen), _weights(out)
+    before, after = _weights(base, backend), _weights(out, backend)
     changed = {k for k in before if not torch.equal(before[k], after[k])}
-    assert changed and all(".visual.merger." in k for k in changed), sorted(changed)[:5]
+    assert changed and all(alignment in k for k in changed), sorted(changed)[:5]
     report = json.loads((out / REPORT_FILE).read_text())
-    assert report["samples"] == len(load_tuning_samples(tuning_data, ("referring",)))
+    assert report["samples"] == len(load_tuning_samples(tuning_data, ("referring",))) and report["backend"] == backend
     assert all(loss == loss for loss in report["losses"]), "finite losses"
 
 

@@ -67,6 +67,18 @@ def test_recording_refuses_bad_input_before_writing(tmp_path):
         record_kitchen(tmp_path / "taken", episodes_per_task=1)
 
 
+def _lerobot_eval(checkpoint: Path, output: Path, task: str, episode_length: int, episodes: int):
+    """Stock `lerobot-eval` on the Kitchen at 32 px, batches of 2, in this process's CPU."""
+    command = [
+        str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=kitchen",
+        f"--env.task={task}", "--env.image_size=32", f"--env.episode_length={episode_length}",
+        f"--eval.n_episodes={episodes}", "--eval.batch_size=2", "--eval.use_async_envs=false", f"--output_dir={output}",
+    ]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
 @pytest.mark.slow
 def test_stock_lerobot_eval_runs_a_trained_oci_checkpoint_on_kitchen(kitchen_demos, tmp_path, tiny_bert):
     """Record → `lerobot-train --policy.type=oci` → `lerobot-eval --env.type=kitchen`, all LeRobot's own CLIs."""
@@ -75,21 +87,7 @@ def test_stock_lerobot_eval_runs_a_trained_oci_checkpoint_on_kitchen(kitchen_dem
     subprocess.run([str(BIN / "lerobot-train"), *args], check=True, capture_output=True, text=True)
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
     evaluation = tmp_path / "eval"
-    command = [
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={checkpoint}",
-        "--policy.device=cpu",
-        "--env.type=kitchen",
-        "--env.task=light_switch",
-        "--env.image_size=32",
-        "--env.episode_length=4",
-        "--eval.n_episodes=2",
-        "--eval.batch_size=2",
-        "--eval.use_async_envs=false",
-        f"--output_dir={evaluation}",
-    ]
-    result = subprocess.run(command, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr[-3000:]
+    _lerobot_eval(checkpoint, evaluation, task="light_switch", episode_length=4, episodes=2)
     info = json.loads((evaluation / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 2
@@ -109,21 +107,8 @@ def test_sim_augmented_policy_asks_the_mllm_once_per_episode_in_stock_lerobot_ev
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert (demos / ANNOTATIONS_DIR / "sim" / "info.json").exists()
     assert "OCI augment:" not in trained.stdout + trained.stderr, "training reads annotations, never the MLLM"
-    command = [
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={train / 'checkpoints' / 'last' / 'pretrained_model'}",
-        "--policy.device=cpu",
-        "--env.type=kitchen",
-        "--env.task=all",
-        "--env.image_size=32",
-        "--env.episode_length=3",
-        "--eval.n_episodes=4",
-        "--eval.batch_size=2",
-        "--eval.use_async_envs=false",
-        f"--output_dir={tmp_path / 'eval'}",
-    ]
-    result = subprocess.run(command, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr[-3000:]
+    checkpoint = train / "checkpoints" / "last" / "pretrained_model"
+    result = _lerobot_eval(checkpoint, tmp_path / "eval", task="all", episode_length=3, episodes=4)
     calls = [line for line in (result.stdout + result.stderr).splitlines() if "OCI augment:" in line]
     assert len(calls) == 4, calls
     parsed = [AugmentedInstruction.from_text(line.split("): ", 1)[1]) for line in calls]

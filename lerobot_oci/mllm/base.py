@@ -26,6 +26,8 @@ class MLLMConfig:
         embedding_tokens: the final-layer hidden states are pooled to this many tokens for feature reuse.
         max_new_tokens: generation budget of a learned backend's answer.
         device: where a learned backend runs.
+        dtype: the weights' dtype (`float32`, `bfloat16`, `float16`); float32 by default because a checkpoint's
+            own half precision is slow or unsupported on CPU.
         offload_after_episode_start: drop the backend's weights from memory once the episode's first frame
             is augmented; they are loaded again at the next episode's first frame.
     """
@@ -36,16 +38,23 @@ class MLLMConfig:
     embedding_tokens: int = 8
     max_new_tokens: int = 160
     device: str = "cpu"
+    dtype: str = "float32"
     offload_after_episode_start: bool = False
 
     def __post_init__(self) -> None:
         if self.embedding_tokens < 1:
             raise ValueError(f"embedding_tokens must be at least 1, got {self.embedding_tokens}")
+        if self.dtype not in ("float32", "bfloat16", "float16"):
+            raise ValueError(f"mllm.dtype is float32, bfloat16 or float16, not {self.dtype!r}")
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return getattr(torch, self.dtype)
 
     def fingerprint(self) -> dict:
         """What decides a backend's answers: annotations made under another fingerprint are not reused."""
         answer = asdict(self)
-        for runtime_only in ("device", "offload_after_episode_start"):
+        for runtime_only in ("device", "dtype", "offload_after_episode_start"):
             answer.pop(runtime_only)
         return answer
 

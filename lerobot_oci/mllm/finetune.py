@@ -64,16 +64,14 @@ def finetune(
     torch.manual_seed(settings.seed)
     backend.load_weights()
     model = backend.model
-    model.requires_grad_(False)
+    trainable = backend.freeze_all_but_alignment()
     if settings.mode == "lora":
         from peft import LoraConfig, get_peft_model
 
         lora = LoraConfig(r=settings.lora_rank, lora_alpha=2 * settings.lora_rank, lora_dropout=0.0,
                           target_modules=list(backend.lora_target_modules))  # fmt: skip
         model = get_peft_model(model, lora)
-    for module in backend.alignment_modules():
-        module.requires_grad_(True)
-    trainable = [p for p in model.parameters() if p.requires_grad]
+        trainable = [p for p in model.parameters() if p.requires_grad]
     report = FinetuneReport(settings, len(samples), sum(p.numel() for p in trainable))
     optimizer = torch.optim.AdamW(trainable, lr=settings.lr)
     order = random.Random(settings.seed)

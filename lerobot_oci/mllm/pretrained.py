@@ -9,6 +9,8 @@ weight size and builds its embedding the same way.
 from __future__ import annotations
 
 import abc
+import contextlib
+import ctypes
 import gc
 from typing import Any
 
@@ -59,12 +61,14 @@ class PretrainedBackend(MLLMBackend):
             self.model.to(self.config.device).eval()
 
     def offload(self) -> None:
+        """Drop the model; on glibc also hand the freed heap back to the system, which `free` alone keeps."""
         if self.model is None:
             return
         self.model = None
         gc.collect()
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
+        _release_freed_heap()
 
     def augment(
         self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None
@@ -97,6 +101,13 @@ class PretrainedBackend(MLLMBackend):
     def alignment_modules(self) -> list[torch.nn.Module]:
         """The loaded model's vision-to-language alignment layers: all that projector-only tuning trains."""
 
+    def freeze_all_but_alignment(self) -> list[torch.nn.Parameter]:
+        """Freeze the loaded model except its alignment layers (the paper's tuning); the trainable parameters."""
+        self.model.requires_grad_(False)
+        for module in self.alignment_modules():
+            module.requires_grad_(True)
+        return [p for p in self.model.parameters() if p.requires_grad]
+
     lora_target_modules: tuple[str, ...] = ("q_proj", "v_proj")
     """Names (peft `target_modules`) of the language model's layers that LoRA adapts."""
 
@@ -104,3 +115,8 @@ class PretrainedBackend(MLLMBackend):
     def training_inputs(self, sample: TuningSample) -> dict[str, torch.Tensor]:
         """One sample as the loaded model's inputs (batch of 1) with `labels`: the answer's tokens, -100
         elsewhere, so `model(**inputs).loss` is the answer's cross-entropy."""
+
+
+def _release_freed_heap() -> None:
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: the allocator keeps what it keeps
+        ctypes.CDLL(None).malloc_trim(0)

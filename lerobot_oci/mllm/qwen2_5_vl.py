@@ -54,7 +54,7 @@ def _same_words(a: str, b: str) -> bool:
 
 
 class Qwen25VLBackend(PretrainedBackend):
-    """Qwen2.5-VL through transformers' native classes (no remote code), run in float32."""
+    """Qwen2.5-VL through transformers' native classes (no remote code), in `mllm.dtype` (float32 by default)."""
 
     name = "qwen2_5_vl"
     default_model = "Qwen/Qwen2.5-VL-3B-Instruct"
@@ -69,7 +69,7 @@ class Qwen25VLBackend(PretrainedBackend):
     def load(self, model_ref: str) -> tuple[Any, Any]:
         from transformers import Qwen2_5_VLForConditionalGeneration, Qwen2_5_VLProcessor
 
-        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_ref, dtype=torch.float32)
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_ref, dtype=self.config.torch_dtype)
         return model, Qwen2_5_VLProcessor.from_pretrained(model_ref)
 
     def hidden_size(self, model_config: Any) -> int:
