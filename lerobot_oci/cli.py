@@ -12,6 +12,7 @@ def _commands() -> dict[str, tuple[str, ModuleType]]:
     from lerobot_oci import annotations, show
     from lerobot_oci.data import real_franka, record_kitchen, tuning
     from lerobot_oci.mllm import finetune
+    from lerobot_oci.mllm.tiny import command as train_mllm
 
     return {
         "annotate": ("run the MLLM once per episode of a dataset and store its answers", annotations),
@@ -20,6 +21,7 @@ def _commands() -> dict[str, tuple[str, ModuleType]]:
         "show": ("draw an episode's first frame with its grounded boxes and augmented instruction", show),
         "make-tuning-data": ("render Kitchen scenes into the MLLM's referring and rewrite tuning sets", tuning),
         "finetune-mllm": ("fine-tune a transformers MLLM backend on the tuning sets (projector or LoRA)", finetune),
+        "train-mllm": ("train the embedded tiny MLLM from scratch on Kitchen scenes (data, stages, card)", train_mllm),
     }
 
 

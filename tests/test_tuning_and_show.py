@@ -83,3 +83,24 @@ def test_show_draws_the_first_frame_with_its_boxes(kitchen_demos, tmp_path, caps
     image = np.asarray(Image.open(png))
     assert image.shape[0] > 300 and image[..., :3].std() > 10
     assert cli_main([*argv[:2], "--episode=9", "--mllm.backend=sim", f"--out={png}"]) == 1
+
+
+def test_randomised_scenes_move_cameras_and_objects_and_keep_boxes_exact():
+    from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+    from lerobot_oci.envs.kitchen.randomise import SceneRandomisation, SceneRandomiser
+    from lerobot_oci.envs.kitchen.scene import box_iou
+
+    env = FrankaKitchenEnv(task="all", image_size=96)
+    try:
+        randomiser = SceneRandomiser(env, SceneRandomisation())
+        env.reset(seed=0, options={"task": "microwave"})
+        fixed = env.render_views()["left"]
+        drawn = [randomiser.apply(np.random.default_rng(seed)) for seed in (3, 3)]
+        assert drawn[0] == drawn[1], "the same generator state draws the same scene"
+        assert drawn[0]["cameras"]["left"]["azimuth"] != 60.0
+        assert not np.array_equal(env.render_views()["left"], fixed)
+        for view in ("left", "right"):
+            boxes, masks = env.object_boxes(view), env.segmentation_boxes(view)
+            assert box_iou(boxes["microwave"], masks["microwave"]) > 0.5, "boxes follow the jittered camera"
+    finally:
+        env.close()

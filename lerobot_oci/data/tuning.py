@@ -13,7 +13,7 @@ import argparse
 import json
 import random
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from importlib.resources import files
 from pathlib import Path
 
@@ -21,6 +21,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from lerobot_oci.envs.kitchen.randomise import SceneRandomisation
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction, format_box
 from lerobot_oci.mllm.prompts import referring_prompt, rewrite_prompt
 from lerobot_oci.mllm.tuning import TuningSample
@@ -73,10 +74,15 @@ def make_tuning_data(
     layout_noise: float = 0.05,
     seed: int = 0,
     grammar: ParaphraseGrammar | None = None,
+    randomisation: SceneRandomisation | None = None,
+    held_out_wordings: bool = False,
 ) -> TuningReport:
-    """Render `scenes` Kitchen scenes (task drawn in turn, layout moved, arm start drawn) in both views and write
-    both tuning sets; each view of a scene is one base rewrite sample plus `paraphrases` re-phrasings."""
+    """Render `scenes` Kitchen scenes (task drawn in turn, layout moved, arm start drawn, and with `randomisation`
+    cameras, lights, object states and the kettle drawn too) in both views and write both tuning sets; each view
+    of a scene is one base rewrite sample plus `paraphrases` re-phrasings (from the held-out part of the grammar
+    with `held_out_wordings`, for evaluation sets)."""
     from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+    from lerobot_oci.envs.kitchen.randomise import SceneRandomiser
     from lerobot_oci.envs.kitchen.tasks import TASKS
 
     out = Path(out)
@@ -86,13 +92,17 @@ def make_tuning_data(
     grammar = grammar or ParaphraseGrammar.load()
     rng = random.Random(seed)
     env = FrankaKitchenEnv(task="all", image_size=image_size, layout_noise=layout_noise)
+    randomiser = SceneRandomiser(env, randomisation) if randomisation else None
+    scene_rng = np.random.default_rng(seed)
     task_names = list(TASKS)
     referring, rewrites = [], []
     try:
         for scene in tqdm(range(scenes), desc="rendering tuning scenes", unit="scene"):
             task = TASKS[task_names[scene % len(task_names)]]
-            obs, _ = env.reset(seed=seed * 100_000 + scene, options={"task": task.name})
-            for view, image in obs["pixels"].items():
+            env.reset(seed=seed * 100_000 + scene, options={"task": task.name})
+            if randomiser:
+                randomiser.apply(scene_rng)
+            for view, image in env.render_views().items():
                 path = f"{IMAGES_DIR}/scene_{scene:05d}_{view}.png"
                 Image.fromarray(image).save(out / path)
                 boxes = {name: tuple(map(float, box)) for name, box in env.scene_boxes(view).items()}
@@ -100,7 +110,7 @@ def make_tuning_data(
                 for name, box in boxes.items():
                     grounded = AugmentedInstruction.from_boxes(name, {name: box}, robot)
                     referring.append(_record("referring", path, referring_prompt(name), format_box(box), grounded))
-                wordings = [task.instruction, *grammar.paraphrases(task.name, paraphrases, rng)]
+                wordings = [task.instruction, *grammar.paraphrases(task.name, paraphrases, rng, held_out_wordings)]
                 for wording in wordings:
                     grounded = AugmentedInstruction.from_boxes(
                         wording, {task.object_name: boxes[task.object_name]}, robot
@@ -111,7 +121,14 @@ def make_tuning_data(
         env.close()
     _write_jsonl(out / REFERRING_FILE, referring)
     _write_jsonl(out / REWRITE_FILE, rewrites)
-    settings = {"scenes": scenes, "paraphrases": paraphrases, "image_size": image_size, "layout_noise": layout_noise}
+    settings = {
+        "scenes": scenes,
+        "paraphrases": paraphrases,
+        "image_size": image_size,
+        "layout_noise": layout_noise,
+        "randomisation": asdict(randomisation) if randomisation else None,
+        "held_out_wordings": held_out_wordings,
+    }
     (out / INFO_FILE).write_text(json.dumps({**settings, "seed": seed, "command": " ".join(sys.argv)}, indent=1))
     return TuningReport(out, scenes, len(referring), len(rewrites))
 
@@ -145,13 +162,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--layout-noise", type=float, default=0.05, help="how far the kitchen moves per scene (m)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--randomise", type=float, default=0.0, help="scene randomisation strength (0: fixed scenes)")
+    parser.add_argument("--held-out-wordings", action="store_true", help="paraphrase with the held-out grammar")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
+        randomisation = SceneRandomisation(strength=args.randomise) if args.randomise > 0 else None
         report = make_tuning_data(
-            args.out, args.scenes, args.paraphrases, args.image_size, args.layout_noise, args.seed
-        )
+            args.out, args.scenes, args.paraphrases, args.image_size, args.layout_noise, args.seed,
+            randomisation=randomisation, held_out_wordings=args.held_out_wordings,
+        )  # fmt: skip
     except FileExistsError as error:
         print(f"make-tuning-data: {error}", file=sys.stderr)
         return 1

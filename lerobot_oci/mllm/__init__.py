@@ -41,12 +41,19 @@ def _llava(config: MLLMConfig) -> MLLMBackend:
     return LlavaBackend(config)
 
 
+def _tiny(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.tiny.backend import TinyBackend
+
+    return TinyBackend(config)
+
+
 BACKENDS: dict[str, Callable[[MLLMConfig], MLLMBackend]] = {
     "none": _none,
     "sim": _sim,
     "florence2": _florence2,
     "qwen2_5_vl": _qwen2_5_vl,
     "llava": _llava,
+    "tiny": _tiny,
 }
 
 

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_oci.envs.kitchen.cameras import CAMERA_VIEWS, resolve_camera_views
+from lerobot_oci.envs.kitchen.cameras import CAMERA_VIEWS, CameraView, resolve_camera_views
 from lerobot_oci.envs.kitchen.config import ARM_JOINTS, KITCHEN_FPS
 from lerobot_oci.envs.kitchen.kinematics import ArmKinematics, grasp_pose
 from lerobot_oci.envs.kitchen.scene import SceneCamera, make_fast, subtree_geoms
@@ -126,6 +126,10 @@ class FrankaKitchenEnv(gym.Env):
         truncated = self._steps >= self.horizon and not success
         return self._observation(robot_obs), float(success), success, truncated, self._info(success)
 
+    def render_views(self) -> dict[str, np.ndarray]:
+        """The current scene from every configured view (what `pixels` holds)."""
+        return {name: self._camera(name).render(self.data) for name in self.view_names}
+
     def render(self) -> np.ndarray:
         """The first view, for `lerobot-eval`'s videos."""
         return self._camera(self.view_names[0]).render(self.data)
@@ -148,6 +152,10 @@ class FrankaKitchenEnv(gym.Env):
         camera = self._camera(view)
         seg = camera.segmentation(self.data)
         return {name: camera.mask_box(seg, geoms) for name, geoms in self._boxed_geoms().items()}
+
+    def set_camera_view(self, name: str, view: CameraView) -> None:
+        """Render (and box) the named view from `view` instead of its fixed pose, e.g. a jittered one."""
+        self._camera(name).set_view(view)
 
     def scene_state(self) -> KitchenSceneState:
         """The simulator state the boxes follow from (what `environment_state` carries)."""
@@ -198,7 +206,7 @@ class FrankaKitchenEnv(gym.Env):
 
     def _observation(self, robot_obs: np.ndarray) -> dict[str, Any]:
         return {
-            "pixels": {name: self._camera(name).render(self.data) for name in self.view_names},
+            "pixels": self.render_views(),
             "agent_pos": robot_obs[:ARM_JOINTS].astype(np.float32),
             "environment_state": self.scene_state().to_vector(),
         }

@@ -57,6 +57,11 @@ class SceneCamera:
         self.camera = mjv_camera(view)
         self.fovy = float(model.vis.global_.fovy)
 
+    def set_view(self, view: CameraView) -> None:
+        """Move the camera; renders and projections both follow, so boxes stay exact."""
+        self.view = view
+        self.camera = mjv_camera(view)
+
     def render(self, data: mujoco.MjData) -> np.ndarray:
         self.renderer.update_scene(data, camera=self.camera)
         return self.renderer.render().copy()
