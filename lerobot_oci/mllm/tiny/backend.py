@@ -9,19 +9,24 @@ image and prompt.
 from __future__ import annotations
 
 import gc
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
-import torch
 from PIL import Image
 
 from lerobot_oci.instruction import AugmentedInstruction, GroundedObject
 from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, pool_tokens
 from lerobot_oci.mllm.prompts import rewrite_prompt
 
+EMBEDDED_CHECKPOINT = "embedded"
+"""`--policy.mllm.model=embedded` (the default): the checkpoint `train-mllm` made that ships inside the package."""
+
 
 def resolve_checkpoint(reference: str) -> Path:
-    """A local checkpoint folder as is, else a Hub repo id fetched into the Hugging Face cache."""
+    """The shipped checkpoint, a local checkpoint folder as is, else a Hub repo id fetched into the HF cache."""
+    if reference == EMBEDDED_CHECKPOINT:
+        return Path(str(files("lerobot_oci.mllm.tiny").joinpath("checkpoint")))
     path = Path(reference).expanduser()
     if path.is_dir():
         return path
@@ -33,14 +38,14 @@ def resolve_checkpoint(reference: str) -> Path:
 
 
 class TinyBackend(MLLMBackend):
-    """Loads a `train-mllm` checkpoint (local folder or Hub id) at the first frame that needs it."""
+    """Loads a `train-mllm` checkpoint (the shipped one, a local folder or a Hub id) at the first frame that needs
+    it; it runs on the CPU (a few million parameters, once per episode), whatever `mllm.device` says."""
 
     name = "tiny"
 
     def __init__(self, config: MLLMConfig):
         super().__init__(config)
-        if not config.model:
-            raise ValueError("the tiny backend needs --policy.mllm.model=<checkpoint folder or Hub id> (train-mllm)")
+        self.reference = config.model or EMBEDDED_CHECKPOINT
         self.model = None
         self.vocabulary = None
         self._width: int | None = None
@@ -56,8 +61,8 @@ class TinyBackend(MLLMBackend):
         if self.model is None:
             from lerobot_oci.mllm.tiny.training import load_tiny_vlm
 
-            self.model, self.vocabulary = load_tiny_vlm(resolve_checkpoint(self.config.model))
-            self.model.to(self.config.device).eval()
+            self.model, self.vocabulary = load_tiny_vlm(resolve_checkpoint(self.reference))
+            self.model.eval()
 
     def offload(self) -> None:
         self.model = None
@@ -66,15 +71,14 @@ class TinyBackend(MLLMBackend):
     def augment(
         self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None
     ) -> AugmentedInstruction:
+        from lerobot_oci.mllm.tiny.training import predict
+
         _, image = self.camera_image(images)
         self.load_weights()
         size = self.model.config.image_size
-        pixels = np.asarray(Image.fromarray(image).convert("RGB").resize((size, size), Image.BILINEAR))
-        images_t = torch.as_tensor(pixels).permute(2, 0, 1)[None].float().div(255).to(self.config.device)
-        prompt = torch.as_tensor([self.vocabulary.encode_prompt(rewrite_prompt(instruction))], device=images_t.device)
-        with torch.inference_mode():
-            ids, states = self.model.generate(images_t, prompt, torch.ones_like(prompt, dtype=torch.bool),
-                                              self.config.max_new_tokens)  # fmt: skip
+        if image.shape[:2] != (size, size):
+            image = np.asarray(Image.fromarray(image).convert("RGB").resize((size, size), Image.BILINEAR))
+        ids, states = predict(self.model, self.vocabulary, [image], [rewrite_prompt(instruction)])
         objects, robot_box = self.vocabulary.decode_answer(ids[0].tolist(), "rewrite")
         grounded = [GroundedObject(name, box, direction) for name, box, direction in objects]
         embedding = pool_tokens(states[0], self.config.embedding_tokens)

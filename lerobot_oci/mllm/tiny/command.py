@@ -14,6 +14,8 @@ import shutil
 from dataclasses import asdict
 from pathlib import Path
 
+import torch
+
 from lerobot_oci.data.tuning import INFO_FILE, load_tuning_samples, make_tuning_data
 from lerobot_oci.envs.kitchen.randomise import SceneRandomisation
 
@@ -77,14 +79,14 @@ def train_mllm(out: Path, scenes: int, heldout_scenes: int, paraphrases: int, st
         train_referring=lines["referring"],
         train_rewrites=lines["rewrite"],
         steps=train_config.steps,
-        wall_minutes=training.get("wall_seconds", 0.0) / 60,
-        machine=training.get("machine", "this machine"),
+        wall_minutes=training["wall_time_s"] / 60,
+        machine=f"{torch.get_num_threads()} CPU threads" if not torch.cuda.is_available() else "CUDA",
         heldout_scenes=heldout_scenes,
-        mean_iou=scores["mean_iou"],
-        direction_pct=100 * scores["direction_accuracy"],
-        parse_pct=100 * scores["parse_rate"],
-        robot_iou=scores.get("robot_iou", float("nan")),
-        referring_iou=scores.get("referring_mean_iou", float("nan")),
+        mean_iou=scores["rewrite_box_iou"],
+        direction_pct=100 * scores["rewrite_direction_accuracy"],
+        parse_pct=100 * scores["rewrite_parse_rate"],
+        robot_iou=scores["rewrite_robot_iou"],
+        referring_iou=scores["referring_iou"],
     )
     (out / "model" / "README.md").write_text(card)
     return {"scores": scores, "training": training, "settings": asdict(train_config)}

@@ -1,0 +1,194 @@
+"""The embedded tiny VLM: vocabulary grammar, training, resume, save/load and its errors, on a 2-scene set."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lerobot_oci.data.tuning import load_tuning_samples, make_tuning_data
+from lerobot_oci.instruction import InstructionFormatError
+from lerobot_oci.mllm.tiny import (
+    AnswerGrammar,
+    TinyTrainConfig,
+    TinyVLMConfig,
+    TinyVocabulary,
+    evaluate_samples,
+    load_tiny_vlm,
+    predict,
+    train_tiny_vlm,
+)
+from lerobot_oci.mllm.tiny import training as tiny_training
+
+SMALL_MODEL = TinyVLMConfig(
+    bins=32, image_size=64, cnn_channels=[8, 16, 16, 32], d_model=32, heads=2, encoder_layers=1, decoder_layers=1,
+    ff_dim=64, max_prompt_len=40, max_target_len=20,
+)  # fmt: skip
+SMALL_TRAINING = TinyTrainConfig(
+    steps=40, images_per_batch=4, prompts_per_image=4, lr=3e-3, warmup_steps=5, referring_warmup=0.25,
+    checkpoint_every=20, log_every=5, threads=1,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tuning_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tiny_tuning") / "set"
+    make_tuning_data(out, scenes=2, paraphrases=1, image_size=64)
+    return out
+
+
+@pytest.fixture(scope="module")
+def samples(tuning_dir):
+    return load_tuning_samples(tuning_dir)
+
+
+@pytest.fixture(scope="module")
+def trained(tuning_dir, tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("tiny_model")
+    return out, train_tiny_vlm(tuning_dir, out, SMALL_MODEL, SMALL_TRAINING)
+
+
+def test_vocabulary_round_trips_every_answer(samples, tmp_path):
+    vocab = TinyVocabulary.build(samples, bins=64)
+    vocab.save(tmp_path / "vocabulary.json")
+    loaded = TinyVocabulary.load(tmp_path / "vocabulary.json")
+    assert loaded.tokens == vocab.tokens and loaded.name_ids == vocab.name_ids
+    half_bin = 0.5 / vocab.bins + 1e-9
+    for sample in samples:
+        objects, robot = loaded.decode_answer(loaded.encode_target(sample), sample.kind)
+        truth = sample.grounded.objects
+        assert len(objects) == len(truth)
+        for (name, box, direction), obj in zip(objects, truth, strict=True):
+            assert max(abs(a - b) for a, b in zip(box, obj.box, strict=True)) <= half_bin
+            if sample.kind == "rewrite":
+                assert (name, direction) == (obj.name, obj.direction)
+            else:
+                assert (name, direction) == ("", "")
+        if sample.kind == "rewrite":
+            assert max(abs(a - b) for a, b in zip(robot, sample.grounded.robot_box, strict=True)) <= half_bin
+        else:
+            assert robot is None
+    assert vocab.encode_prompt("Crank the knob!")[0] == vocab.unk  # a held-out verb
+    assert vocab.quantise(1.0) == vocab.bins - 1 and vocab.quantise(0.0) == 0
+
+
+def test_malformed_answers_raise(samples):
+    vocab = TinyVocabulary.build(samples, bins=32)
+    rewrite = vocab.encode_target(next(s for s in samples if s.kind == "rewrite"))
+    referring = vocab.encode_target(next(s for s in samples if s.kind == "referring"))
+    box_at = rewrite.index(vocab.box)
+    word = vocab.index["knob"]
+    loc = vocab.first_loc
+    broken = {
+        "no eos": rewrite[:-1],
+        "loc where a name belongs": [loc, *rewrite],
+        "word inside a box": [*rewrite[: box_at + 2], word, *rewrite[box_at + 3 :]],
+        "no direction": [*rewrite[: box_at + 5], *rewrite[box_at + 6 :]],
+        "no robot box": [*rewrite[: box_at + 6], vocab.eos],
+        "inverted box": [*rewrite[: box_at + 1], loc + 20, loc, loc + 10, loc + 5, *rewrite[box_at + 5 :]],
+        "tokens after the robot box": [*rewrite[:-1], word, vocab.eos],
+        "unknown name": [vocab.unk, *rewrite[rewrite.index(vocab.box) :]],
+    }
+    for ids in broken.values():
+        with pytest.raises(InstructionFormatError):
+            vocab.decode_answer(ids, "rewrite")
+    for ids in ([*referring[:3], vocab.eos], [vocab.eos], [*referring[:-1], loc, vocab.eos], rewrite):
+        with pytest.raises(InstructionFormatError):
+            vocab.decode_answer(ids, "referring")
+
+
+def test_grammar_only_allows_legal_next_tokens(samples):
+    vocab = TinyVocabulary.build(samples, bins=32)
+    grammar = AnswerGrammar(len(vocab), vocab.bins, vocab.name_ids)
+    rewrite = vocab.encode_target(next(s for s in samples if s.kind == "rewrite"))
+    for at, token in enumerate(rewrite):  # the true answer is legal at every step
+        rule, lowest = grammar.next_rule(rewrite[:at])
+        assert grammar.masks[rule][token] and (not vocab.is_loc(token) or token - vocab.first_loc >= lowest)
+    box_at = rewrite.index(vocab.box)
+    assert grammar.next_rule(rewrite[: box_at + 1]) == ("loc", 0)
+    assert grammar.next_rule(rewrite[: box_at + 3]) == ("loc", rewrite[box_at + 1] - vocab.first_loc)
+    assert grammar.next_rule(rewrite[: box_at + 5])[0] == "direction"
+    assert grammar.next_rule(rewrite) == ("pad", 0)
+
+
+def test_training_lowers_the_loss_and_the_saved_model_answers_the_same(trained, samples):
+    out, report = trained
+    history = json.loads((out / "training.json").read_text())["history"]
+    assert report["steps"] == SMALL_TRAINING.steps
+    assert history[-1]["loss"] < 0.8 * history[0]["loss"]
+    model, vocab = load_tiny_vlm(out)
+    images, prompts = [s.image for s in samples[:12]], [s.prompt for s in samples[:12]]
+    first, states = predict(model, vocab, images, prompts)
+    again, _ = predict(model, vocab, images, prompts)
+    assert torch.equal(first, again)
+    assert states.shape[0] == 12 and states.shape[2] == SMALL_MODEL.d_model
+    reloaded, _ = load_tiny_vlm(out)
+    assert torch.equal(predict(reloaded, vocab, images, prompts)[0], first)
+    for answer in first.tolist():  # whatever it answers, the grammar keeps it readable once it ends
+        if vocab.eos in answer:
+            vocab.decode_answer(answer, "referring" if vocab.is_loc(answer[0]) else "rewrite")
+    scores = evaluate_samples(model, vocab, samples)
+    for key in ("rewrite_parse_rate", "rewrite_box_iou", "rewrite_robot_iou", "referring_iou"):
+        assert 0.0 <= scores[key] <= 1.0
+
+
+def test_resume_finishes_like_an_uninterrupted_run(trained, tuning_dir, tmp_path, monkeypatch):
+    uninterrupted, _ = trained
+    save = tiny_training._save_checkpoint
+
+    def save_then_stop(folder, state, keep=2):
+        save(folder, state, keep)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tiny_training, "_save_checkpoint", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_tiny_vlm(tuning_dir, tmp_path, SMALL_MODEL, SMALL_TRAINING)
+    assert not (tmp_path / "model.safetensors").exists()
+    monkeypatch.setattr(tiny_training, "_save_checkpoint", save)
+    report = train_tiny_vlm(tuning_dir, tmp_path, SMALL_MODEL, SMALL_TRAINING)
+    assert report["steps"] == SMALL_TRAINING.steps
+    assert report["resumed_from"] == [SMALL_TRAINING.checkpoint_every]
+    steps = [h["step"] for h in json.loads((tmp_path / "training.json").read_text())["history"]]
+    assert steps == list(range(SMALL_TRAINING.log_every, SMALL_TRAINING.steps + 1, SMALL_TRAINING.log_every))
+    resumed, reference = load_file(tmp_path / "model.safetensors"), load_file(uninterrupted / "model.safetensors")
+    for name, tensor in reference.items():
+        torch.testing.assert_close(resumed[name], tensor, msg=name)
+    with pytest.raises(ValueError, match="other settings"):
+        train_tiny_vlm(tuning_dir, tmp_path, SMALL_MODEL, replace(SMALL_TRAINING, lr=1e-3))
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for name in ("config.json", "model.safetensors", "vocabulary.json"):
+        (dst / name).write_bytes((src / name).read_bytes())
+    return dst
+
+
+def test_broken_checkpoints_give_clear_errors(trained, tmp_path):
+    out, _ = trained
+    missing = _copy(out, tmp_path / "missing")
+    (missing / "vocabulary.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"vocabulary\.json"):
+        load_tiny_vlm(missing)
+    corrupt = _copy(out, tmp_path / "corrupt")
+    (corrupt / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_tiny_vlm(corrupt)
+    shapes = _copy(out, tmp_path / "shapes")
+    config = json.loads((shapes / "config.json").read_text())
+    (shapes / "config.json").write_text(json.dumps({**config, "d_model": 48, "ff_dim": 96}))
+    with pytest.raises(ValueError, match="does not fit"):
+        load_tiny_vlm(shapes)
+    words = _copy(out, tmp_path / "words")
+    vocab = json.loads((words / "vocabulary.json").read_text())
+    (words / "vocabulary.json").write_text(json.dumps({**vocab, "words": vocab["words"][:-1]}))
+    with pytest.raises(ValueError, match="tokens"):
+        load_tiny_vlm(words)
+    bad_json = _copy(out, tmp_path / "bad_json")
+    (bad_json / "config.json").write_text("{")
+    with pytest.raises(ValueError, match="config"):
+        load_tiny_vlm(bad_json)
