@@ -10,6 +10,7 @@ from types import ModuleType
 
 def _commands() -> dict[str, tuple[str, ModuleType]]:
     from lerobot_oci import annotations, show
+    from lerobot_oci.benchmark import command as benchmark
     from lerobot_oci.data import real_franka, record_kitchen, tuning
     from lerobot_oci.mllm import finetune
     from lerobot_oci.mllm.tiny import command as train_mllm
@@ -22,6 +23,7 @@ def _commands() -> dict[str, tuple[str, ModuleType]]:
         "make-tuning-data": ("render Kitchen scenes into the MLLM's referring and rewrite tuning sets", tuning),
         "finetune-mllm": ("fine-tune a transformers MLLM backend on the tuning sets (projector or LoRA)", finetune),
         "train-mllm": ("train the embedded tiny MLLM from scratch on Kitchen scenes (data, stages, card)", train_mllm),
+        "benchmark": ("the paper's Kitchen experiments: train and evaluate every cell, then the report", benchmark),
     }
 
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import OBS_IMAGES
 
 from lerobot_oci.encoders import EMBEDDED_IMAGE_WEIGHTS, EMBEDDED_TEXT_ENCODER
 from lerobot_oci.mllm.base import MLLMConfig
@@ -30,14 +31,23 @@ class OCIConfig(PreTrainedConfig):
         image_encoder: `efficientnet_lite0` (RT-1's family), `resnet18` (torchvision) or `timm:<name>`.
         image_encoder_weights: `embedded` (PyPI-shipped ImageNet EfficientNet-Lite0), a weights file, a
             folder with `model.safetensors`, a Hub repo id, or None for random initialisation.
+        cameras: the views the policy reads (e.g. `["left"]`); empty reads every `observation.images.*`.
         freeze_image_encoder: keep the pre-trained trunk fixed (False fine-tunes it at
             `optimizer_lr_backbone`).
+        finetune_last_stage: with a frozen trunk, still fine-tune its last stage (at `optimizer_lr_backbone`).
+        cache_image_features: during training, memoise the frozen part of the trunk by image content (the
+            same frames come back every epoch); at most `image_feature_cache_size` images are kept.
+        random_shift: DrQ's augmentation during training: pad each image by this many pixels and crop it
+            back at a random offset (0 = off).
         image_token_grid: each view's feature map is pooled to grid x grid tokens.
+        use_language: read the instruction at all (False gives an R3M-style policy: images and state only).
         text_encoder: `embedded:all-MiniLM-L6-v2`, a Hub id or a local transformers folder; T5 models use
             their encoder only. The same reference names the tokenizer.
         tokenizer_max_length: token budget of the (augmented) instruction.
         dim_model: width D' of every token of the multimodal sequence M.
         attention_rates: one down-sampling rate r_i per head of the multi-scale cross-attention.
+        temporal_ensemble_coeff: ACT's temporal ensembling of overlapping chunks (needs n_action_steps=1;
+            ACT uses 0.01); None executes chunks as they come.
         n_readout_tokens: learned queries that read M for the action head (an MLP needs a fixed-size input).
         head_hidden_dim: width of the 3-layer ReLU MLP action head.
         use_feature_reuse: inject the MLLM embedding through the Feature Reuse Mechanism. Off, the policy
@@ -63,8 +73,15 @@ class OCIConfig(PreTrainedConfig):
 
     image_encoder: str = "efficientnet_lite0"
     image_encoder_weights: str | None = EMBEDDED_IMAGE_WEIGHTS
+    cameras: tuple[str, ...] = ()
     freeze_image_encoder: bool = True
+    finetune_last_stage: bool = False
+    cache_image_features: bool = False
+    image_feature_cache_size: int = 20000
+    random_shift: int = 0
     image_token_grid: int = 4
+
+    use_language: bool = True
 
     text_encoder: str = EMBEDDED_TEXT_ENCODER
     tokenizer_max_length: int = 96
@@ -74,6 +91,7 @@ class OCIConfig(PreTrainedConfig):
     n_readout_tokens: int = 4
     head_hidden_dim: int = 512
     dropout: float = 0.1
+    temporal_ensemble_coeff: float | None = None
 
     use_feature_reuse: bool = False
     mllm_embedding_dim: int = 256
@@ -91,6 +109,7 @@ class OCIConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         self.attention_rates = tuple(self.attention_rates)
+        self.cameras = tuple(self.cameras)
         if self.n_obs_steps != 1:
             raise ValueError(f"OCI reads the current observation only; got n_obs_steps={self.n_obs_steps}")
         if not 1 <= self.n_action_steps <= self.chunk_size:
@@ -104,6 +123,20 @@ class OCIConfig(PreTrainedConfig):
             )
         if self.loss not in ("mse", "l1"):
             raise ValueError(f"loss must be 'mse' or 'l1', got {self.loss!r}")
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                "temporal_ensemble_coeff averages a new chunk at every step, so it needs n_action_steps=1 "
+                f"(got {self.n_action_steps})"
+            )
+        if self.cache_image_features and (not self.freeze_image_encoder or self.random_shift):
+            raise ValueError(
+                "cache_image_features memoises a frozen trunk's output for an unchanged image; it cannot be "
+                "combined with freeze_image_encoder=false or random_shift > 0"
+            )
+        if self.finetune_last_stage and not self.freeze_image_encoder:
+            raise ValueError("finetune_last_stage=true only applies to a frozen trunk (freeze_image_encoder=true)")
+        if self.augment_instruction and not self.use_language:
+            raise ValueError("augment_instruction=true rewrites an instruction that use_language=false never reads")
         if self.augment_instruction and self.mllm.backend == "none":
             raise ValueError(
                 "augment_instruction=true needs an MLLM backend, but --policy.mllm.backend is 'none' "
@@ -117,6 +150,15 @@ class OCIConfig(PreTrainedConfig):
         return None
 
     def validate_features(self) -> None:
+        """Checks the features and, when `cameras` is set, drops the other views from `input_features`."""
+        if self.cameras:
+            wanted = {f"{OBS_IMAGES}.{name}" for name in self.cameras}
+            missing = sorted(wanted - set(self.image_features))
+            if missing:
+                raise ValueError(f"cameras {missing} are not among the inputs {sorted(self.image_features)}")
+            self.input_features = {
+                key: ft for key, ft in self.input_features.items() if ft.type is not FeatureType.VISUAL or key in wanted
+            }
         if not self.image_features:
             raise ValueError("OCI needs at least one camera among the inputs (observation.images.*)")
         if self.action_feature is None:

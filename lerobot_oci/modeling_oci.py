@@ -21,10 +21,12 @@ import torch.nn.functional as F
 from huggingface_hub import ModelCard, ModelCardData
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import LeRobotDatasetMetadata
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_oci.augmentation import random_shift
 from lerobot_oci.configuration_oci import OCIConfig
 from lerobot_oci.encoders import ImageEncoder, TextEncoder
 from lerobot_oci.episodes import start_rollout
@@ -65,17 +67,20 @@ class OCIPolicy(PreTrainedPolicy):
             dim,
             config.image_token_grid,
             config.freeze_image_encoder,
+            config.finetune_last_stage,
+            config.image_feature_cache_size if config.cache_image_features else 0,
         )
-        self.text_encoder = TextEncoder(config.text_encoder, dim)
+        self.text_encoder = TextEncoder(config.text_encoder, dim) if config.use_language else None
         n_image_tokens = config.image_token_grid**2
         self.image_pos_embed = nn.Parameter(torch.zeros(1, n_image_tokens, dim))
         self.view_embed = nn.Parameter(torch.zeros(len(self.camera_keys), 1, dim))
-        self.text_type_embed = nn.Parameter(torch.zeros(1, 1, dim))
+        self.text_type_embed = nn.Parameter(torch.zeros(1, 1, dim)) if config.use_language else None
         state = config.robot_state_feature
         self.state_dim = state.shape[0] if state is not None else 0
         self.state_proj = nn.Linear(self.state_dim, dim) if self.state_dim else None
         for p in (self.image_pos_embed, self.view_embed, self.text_type_embed):
-            nn.init.trunc_normal_(p, std=0.02)
+            if p is not None:
+                nn.init.trunc_normal_(p, std=0.02)
 
         self.readout_queries = nn.Parameter(torch.randn(1, config.n_readout_tokens, dim) * 0.02)
         self.readout = CrossAttentionBlock(dim, config.attention_rates, config.dropout)
@@ -105,7 +110,13 @@ class OCIPolicy(PreTrainedPolicy):
         preprocessor (through the rollout clock) to ask the MLLM again at the next frame."""
         start_rollout()
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
-        self.text_encoder.clear_cache()
+        self._ensembler = (
+            ACTTemporalEnsembler(self.config.temporal_ensemble_coeff, self.config.chunk_size)
+            if self.config.temporal_ensemble_coeff is not None
+            else None
+        )
+        if self.text_encoder is not None:
+            self.text_encoder.clear_cache()
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -115,8 +126,11 @@ class OCIPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """The next action; a new chunk is predicted once the previous one's first n_action_steps ran."""
+        """The next action: a new chunk once the previous one's first n_action_steps ran or, with temporal
+        ensembling, the weighted mean of every chunk predicted for this step (a new chunk each step)."""
         self.eval()
+        if self._ensembler is not None:
+            return self._ensembler.update(self._predict(batch))
         if not self._action_queue:
             chunk = self._predict(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
@@ -170,7 +184,8 @@ class OCIPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------------------------- network
 
     def _check_batch(self, batch: dict[str, Tensor]) -> None:
-        missing = [key for key in (*self.camera_keys, OBS_LANGUAGE_TOKENS) if key not in batch]
+        language = [OBS_LANGUAGE_TOKENS] if self.text_encoder is not None else []
+        missing = [key for key in (*self.camera_keys, *language) if key not in batch]
         if missing:
             hint = (
                 " (the task string is tokenised by the OCI preprocessor: run batches through it)"
@@ -205,18 +220,23 @@ class OCIPolicy(PreTrainedPolicy):
         """The multimodal sequence M, its validity mask and the state token."""
         images = torch.stack([batch[key] for key in self.camera_keys], dim=1)  # (B, V, 3, H, W)
         b, v = images.shape[:2]
-        image_tokens = self.image_encoder(images.flatten(0, 1)).unflatten(0, (b, v))
+        images = images.flatten(0, 1)
+        if self.training and self.config.random_shift:
+            images = random_shift(images, self.config.random_shift)
+        image_tokens = self.image_encoder(images).unflatten(0, (b, v))
         image_tokens = (image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)).flatten(1, 2)
-        text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
-        text_tokens = self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed
-        parts = [image_tokens, text_tokens]
+        # Image and state tokens are always present; only the text has padding.
+        always = torch.ones(b, image_tokens.shape[1], dtype=torch.bool, device=image_tokens.device)
+        parts, valid = [image_tokens], [always]
+        if self.text_encoder is not None:
+            text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
+            parts.append(self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed)
+            valid.append(text_mask)
         state_token = None
         if self.state_proj is not None:
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
             parts.append(state_token)
-        # Image and state tokens are always present; only the text has padding.
-        always = torch.ones(b, image_tokens.shape[1], dtype=torch.bool, device=text_mask.device)
-        valid = [always, text_mask] + ([always[:, :1]] if state_token is not None else [])
+            valid.append(always[:, :1])
         return torch.cat(parts, dim=1), torch.cat(valid, dim=1), state_token
 
     def _predict(self, batch: dict[str, Tensor]) -> Tensor:

@@ -11,7 +11,7 @@ import torch
 from safetensors.torch import load_file
 
 from lerobot_oci.data.tuning import load_tuning_samples, make_tuning_data
-from lerobot_oci.instruction import InstructionFormatError
+from lerobot_oci.instruction import AugmentedInstruction, GroundedObject, InstructionFormatError, relative_direction
 from lerobot_oci.mllm.tiny import (
     AnswerGrammar,
     TinyTrainConfig,
@@ -113,6 +113,20 @@ def test_grammar_only_allows_legal_next_tokens(samples):
     assert grammar.next_rule(rewrite[: box_at + 3]) == ("loc", rewrite[box_at + 1] - vocab.first_loc)
     assert grammar.next_rule(rewrite[: box_at + 5])[0] == "direction"
     assert grammar.next_rule(rewrite) == ("pad", 0)
+
+
+def test_augmentation_moves_boxes_with_the_image_and_recomputes_directions():
+    knob = GroundedObject("knob", (0.50, 0.30, 0.54, 0.34), "bottom")  # stale: recomputed from the moved boxes
+    answer = AugmentedInstruction("turn the knob", [knob], (0.45, 0.36, 0.90, 0.90))
+    moved = tiny_training._shifted(answer, 0.05, -0.04)
+    assert moved.objects[0].box == pytest.approx((0.55, 0.26, 0.59, 0.30))
+    assert moved.robot_box == pytest.approx((0.50, 0.32, 0.95, 0.86))
+    assert moved.objects[0].direction == relative_direction(moved.objects[0].box, moved.robot_box) == "top"
+    edge = AugmentedInstruction("turn the knob", [GroundedObject("knob", (0.97, 0.3, 1.0, 0.34), "top")], (0, 0, 1, 1))
+    assert tiny_training._shifted(edge, 0.03, 0.0) is None  # half of the knob would leave the picture
+    assert tiny_training._allowed_shift(5, low_cut=True, high_cut=False) == -5  # cut on the left: move left
+    assert tiny_training._allowed_shift(-5, low_cut=True, high_cut=False) == -5
+    assert tiny_training._allowed_shift(5, low_cut=True, high_cut=True) == 0
 
 
 def test_training_lowers_the_loss_and_the_saved_model_answers_the_same(trained, samples):

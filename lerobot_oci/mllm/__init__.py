@@ -41,6 +41,12 @@ def _llava(config: MLLMConfig) -> MLLMBackend:
     return LlavaBackend(config)
 
 
+def _blip2(config: MLLMConfig) -> MLLMBackend:
+    from lerobot_oci.mllm.blip2 import Blip2Backend
+
+    return Blip2Backend(config)
+
+
 def _tiny(config: MLLMConfig) -> MLLMBackend:
     from lerobot_oci.mllm.tiny.backend import TinyBackend
 
@@ -53,6 +59,7 @@ BACKENDS: dict[str, Callable[[MLLMConfig], MLLMBackend]] = {
     "florence2": _florence2,
     "qwen2_5_vl": _qwen2_5_vl,
     "llava": _llava,
+    "blip2": _blip2,
     "tiny": _tiny,
 }
 

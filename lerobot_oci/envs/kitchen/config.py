@@ -24,11 +24,14 @@ ARM_JOINTS = 9
 @EnvConfig.register_subclass("kitchen")
 @dataclass
 class KitchenEnvConfig(EnvConfig):
-    """`task`: one of the five task names or `all` (the task is drawn per episode); `camera_views`: which of the
-    named views to render; `layout_noise`: how far (metres) the kitchen moves per episode (to the right or towards
-    the robot; to the left or away by at most 2 cm, the arm's reach)."""
+    """`task`: one of the five task names, a comma-separated list or `all` (the task is drawn per episode);
+    `split_tasks`: one vector env per task instead, so `lerobot-eval` runs `n_episodes` of each and reports each
+    task in `eval_info.json`; `camera_views`: which of the named views to render; `layout_noise`: how far
+    (metres) the kitchen moves per episode (to the right or towards the robot; to the left or away by at most
+    2 cm, the arm's reach)."""
 
     task: str = "microwave"
+    split_tasks: bool = False
     fps: int = KITCHEN_FPS
     episode_length: int | None = None
     camera_views: str = "left,right"
@@ -61,18 +64,26 @@ class KitchenEnvConfig(EnvConfig):
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """One vector env for the configured task (or for `all`, each sub-env drawing its task per episode).
+        """One vector env for the configured task (or for `all`, each sub-env drawing its task per episode), or
+        with `split_tasks` one per task, keyed by the task's name as LeRobot's multi-task suites are.
 
         Sub-envs freeze once their episode ends (LeRobot's `FreezeAfterEpisodeEnd`), as LeRobot's own
         benchmarks do: `lerobot-eval` steps a batch until its slowest episode ends, and a frozen sub-env neither
         simulates nor starts an autoreset episode that would ask the MLLM again for nothing."""
+        if self.split_tasks:
+            names = [task.name for task in resolve_tasks(self.task)]
+            return {
+                name: {0: self._vector_env({**self.gym_kwargs, "task": name}, n_envs, use_async_envs)} for name in names
+            }
+        return {self.type: {0: self._vector_env(self.gym_kwargs, n_envs, use_async_envs)}}
+
+    @staticmethod
+    def _vector_env(kwargs: dict, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
         from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 
-        make_one = freeze_after_episode_end(partial(FrankaKitchenEnv, **self.gym_kwargs))
+        make_one = freeze_after_episode_end(partial(FrankaKitchenEnv, **kwargs))
         if use_async_envs and n_envs > 1:
-            vec = gym.vector.AsyncVectorEnv(
+            return gym.vector.AsyncVectorEnv(
                 [make_one] * n_envs, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
             )
-        else:
-            vec = gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        return {self.type: {0: vec}}
+        return gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)

@@ -92,6 +92,7 @@ class _Pool:
     prompts: list[list[int]]
     grounded: list[AugmentedInstruction]
     by_image: list[dict[str, list[int]]]  # image -> kind -> sample indices
+    cut: list[list[bool]]  # image -> whether a box reaches its left, top, right, bottom edge
 
     @classmethod
     def build(cls, samples: Sequence[TuningSample], vocab: TinyVocabulary, robot_referring: bool) -> _Pool:
@@ -100,13 +101,14 @@ class _Pool:
         its edges, yet the tuning sets only ask for it inside rewrites."""
         index: dict[bytes, int] = {}
         images: list[np.ndarray] = []
-        pool = cls(torch.empty(0), [], [], [], [])
+        pool = cls(torch.empty(0), [], [], [], [], [])
         for sample in samples:
             key = hashlib.blake2b(sample.image.tobytes(), digest_size=16).digest() + bytes(sample.image.shape)
             if key not in index:
                 index[key] = len(images)
                 images.append(sample.image)
                 pool.by_image.append(defaultdict(list))
+                pool.cut.append([False] * 4)
                 if robot_referring and sample.grounded.robot_box is not None:
                     robot = sample.grounded.robot_box
                     grounded = AugmentedInstruction.from_boxes(ROBOT_NAME, {ROBOT_NAME: robot}, robot)
@@ -117,10 +119,27 @@ class _Pool:
         return pool
 
     def add(self, image: int, kind: str, prompt: str, grounded: AugmentedInstruction, vocab: TinyVocabulary) -> None:
+        for box in [grounded.robot_box, *(o.box for o in grounded.objects)]:
+            if box is not None:
+                self.cut[image] = [a or b for a, b in zip(self.cut[image], _reaches_edge(box), strict=True)]
         self.by_image[image][kind].append(len(self.kinds))
         self.kinds.append(kind)
         self.prompts.append(vocab.encode_prompt(prompt))
         self.grounded.append(grounded)
+
+
+def _reaches_edge(box: Box) -> list[bool]:
+    return [box[0] <= 0.0, box[1] <= 0.0, box[2] >= 1.0, box[3] >= 1.0]
+
+
+def _allowed_shift(shift: int, low_cut: bool, high_cut: bool) -> int:
+    """A box cut by the image's edge goes on beyond it, where a shift would show repeated edge pixels instead
+    of the rest of the object: such an image only moves towards that edge (and not at all if cut on both)."""
+    if low_cut and high_cut:
+        return 0
+    if (low_cut and shift > 0) or (high_cut and shift < 0):
+        return -shift
+    return shift
 
 
 def _shift_box(box: Box, dx: float, dy: float) -> Box:
@@ -179,7 +198,8 @@ class _Batcher:
         picked: list[tuple[int, int]] = []  # (row in the image batch, sample)
         answers: list[AugmentedInstruction] = []
         for row, image in enumerate(image_ids):
-            kinds = self.pool.by_image[image]
+            kinds, (left, top, right, bottom) = self.pool.by_image[image], self.pool.cut[image]
+            shifts[row] = [_allowed_shift(shifts[row][0], left, right), _allowed_shift(shifts[row][1], top, bottom)]
             chosen = []
             for _ in range(c.prompts_per_image):
                 wants_rewrite = not stage_one and float(self._uniform(1)) < c.rewrite_share

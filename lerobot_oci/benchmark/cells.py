@@ -1,0 +1,122 @@
+"""One benchmark cell: a (variant, backend, layout, view, demos, seed) policy, trained by `lerobot-train`
+and evaluated by `lerobot-eval` on every task, and the record it leaves behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from lerobot_oci.benchmark.budgets import LAYOUT_NOISE, Budget
+from lerobot_oci.benchmark.variants import VARIANTS
+
+EVAL_SEED = 100_000
+"""First evaluation seed: far from the recording seeds, and the same for every cell (paired comparisons)."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    variant: str
+    backend: str | None
+    layout: str
+    view: str
+    demos: int
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.variant}-{self.backend or 'none'}-{self.layout}-{self.view}-{self.demos}demos-seed{self.seed}"
+
+    @property
+    def row(self) -> str:
+        """The table row: the variant and the backend that rewrote its instructions."""
+        return self.variant if self.backend is None else f"{self.variant}[{self.backend}]"
+
+
+def dataset_name(layout: str, view: str) -> str:
+    return f"kitchen-{layout}-{view}"
+
+
+def train_command(
+    cell: Cell, budget: Budget, data_root: Path, output: Path, embedding_dim: int | None, device: str
+) -> list[str]:
+    """`lerobot-train` on the cell's first `demos` demonstrations of each task (episodes are round-robin)."""
+    episodes = ",".join(str(i) for i in range(cell.demos * len(budget.tasks)))
+    return [
+        "lerobot-train",
+        f"--dataset.repo_id=local/{dataset_name(cell.layout, cell.view)}",
+        f"--dataset.root={data_root}",
+        f"--dataset.episodes=[{episodes}]",
+        "--policy.type=oci",
+        "--policy.push_to_hub=false",
+        f"--policy.device={device}",
+        *VARIANTS[cell.variant].policy_flags(cell.backend, embedding_dim),
+        *budget.train_flags,
+        f"--steps={budget.steps}",
+        f"--batch_size={budget.batch_size}",
+        f"--save_freq={budget.steps}",
+        f"--log_freq={max(1, budget.steps // 20)}",
+        f"--num_workers={budget.num_workers}",
+        f"--seed={cell.seed}",
+        f"--output_dir={output}",
+        "--wandb.enable=false",
+    ]
+
+
+def eval_command(cell: Cell, budget: Budget, checkpoint: Path, output: Path, device: str) -> list[str]:
+    """Stock `lerobot-eval` with one vector env per task, so `eval_info.json` reports each task."""
+    return [
+        "lerobot-eval",
+        f"--policy.path={checkpoint}",
+        f"--policy.device={device}",
+        "--env.type=kitchen",
+        f"--env.task={','.join(budget.tasks)}",
+        "--env.split_tasks=true",
+        f"--env.camera_views={cell.view}",
+        f"--env.image_size={budget.image_size}",
+        f"--env.layout_noise={LAYOUT_NOISE[cell.layout]}",
+        *budget.eval_flags,
+        f"--eval.n_episodes={budget.eval_episodes}",
+        f"--eval.batch_size={min(budget.eval_batch_size, budget.eval_episodes)}",
+        "--eval.use_async_envs=false",
+        f"--seed={EVAL_SEED}",
+        f"--output_dir={output}",
+    ]
+
+
+def successes_per_task(eval_info: dict) -> dict[str, list[bool]]:
+    """Each task's per-episode successes from `lerobot-eval`'s `eval_info.json` (split_tasks layout)."""
+    per_task = {
+        entry["task_group"]: [bool(s) for s in entry["metrics"]["successes"]] for entry in eval_info["per_task"]
+    }
+    if not per_task:
+        raise ValueError("eval_info.json holds no per-task results (was the env built with split_tasks=true?)")
+    return per_task
+
+
+def final_loss(train_log: str) -> float | None:
+    """The last `loss:` lerobot-train logged."""
+    found = re.findall(r"\bloss:([0-9.]+(?:e-?\d+)?)", train_log)
+    return float(found[-1]) if found else None
+
+
+def write_result(path: Path, record: dict) -> None:
+    """Write atomically: a half-written record never marks a cell as done."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".tmp")
+    partial.write_text(json.dumps(record, indent=1))
+    os.replace(partial, path)
+
+
+def cell_record(cell: Cell, per_task: dict[str, list[bool]], **details) -> dict:
+    episodes = [s for successes in per_task.values() for s in successes]
+    return {
+        "key": cell.key,
+        "cell": asdict(cell),
+        "success_rate": sum(episodes) / len(episodes),
+        "n_episodes": len(episodes),
+        "per_task": {task: {"success_rate": sum(s) / len(s), "successes": s} for task, s in per_task.items()},
+        **details,
+    }

@@ -1,0 +1,111 @@
+"""`lerobot-oci benchmark`: the paper's Kitchen experiments with LeRobot's own train and eval loops.
+
+    lerobot-oci benchmark --budget quick --out outputs/benchmark_quick      # 2 CPU cores, < 1 hour, noisy
+    lerobot-oci benchmark --budget full --out outputs/benchmark_full --workers 4 [--shard 0/2] [--device cuda]
+
+Each finished cell is saved in OUT/cells/ at once; a rerun skips it. The report (OUT/results.{md,png,json})
+is rewritten from every finished cell at the end of a run, or alone with --report-only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from dataclasses import asdict
+from pathlib import Path
+
+from lerobot_oci.benchmark.budgets import BUDGETS, Budget
+from lerobot_oci.benchmark.cells import Cell, write_result
+from lerobot_oci.benchmark.performance import PERFORMANCE_FILE, performance_report
+from lerobot_oci.benchmark.report import write_report
+from lerobot_oci.benchmark.runner import BACKENDS_FILE, BIN, Layout, plan, run_benchmark
+
+BUDGET_FILE = "budget.json"
+
+
+def _shard(text: str) -> tuple[int, int]:
+    index, count = (int(part) for part in text.split("/"))
+    if not 0 <= index < count:
+        raise argparse.ArgumentTypeError(f"--shard wants i/n with 0 <= i < n, got {text!r}")
+    return index, count
+
+
+def _models(pairs: list[str]) -> dict[str, str]:
+    bad = [pair for pair in pairs if "=" not in pair]
+    if bad:
+        raise argparse.ArgumentTypeError(f"--mllm-model wants backend=model, got {bad}")
+    return dict(pair.split("=", 1) for pair in pairs)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--budget", choices=sorted(BUDGETS), default="quick")
+    parser.add_argument("--out", type=Path, required=True, help="folder for datasets, runs, cells and the report")
+    parser.add_argument("--workers", type=int, default=1, help="cells trained and evaluated in parallel")
+    parser.add_argument("--shard", type=_shard, default=(0, 1), help="run only cells i, i+n, ... (i/n)")
+    parser.add_argument("--device", default="cpu", help="the policies' device (cpu, cuda)")
+    parser.add_argument("--mllm-model", action="append", default=[], help="backend=model (Hub id or folder)")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished cells")
+
+
+def check_budget(out: Path, budget: Budget) -> None:
+    """A folder holds one budget: cells of another one must not be mixed into its tables."""
+    path = out / BUDGET_FILE
+    wanted = json.loads(json.dumps(asdict(budget)))
+    if path.exists():
+        found = json.loads(path.read_text())
+        if found != wanted:
+            changed = sorted(k for k in wanted if found.get(k) != wanted[k])
+            raise ValueError(
+                f"{out} holds a benchmark run with other settings ({', '.join(changed)}); use another --out"
+            )
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(wanted, indent=1))
+
+
+def finished(budget: Budget, out: Path) -> list[dict]:
+    layout = Layout(out)
+    return [json.loads(layout.result(c).read_text()) for c in plan(budget) if layout.result(c).exists()]
+
+
+def report(budget: Budget, out: Path, failed: list[str], performance: dict | None) -> dict:
+    cells: list[Cell] = plan(budget)
+    records = finished(budget, out)
+    backends = json.loads((out / BACKENDS_FILE).read_text()) if (out / BACKENDS_FILE).exists() else {}
+    skipped = {
+        c.key: backends[c.backend]["unavailable"]
+        for c in cells
+        if c.backend in backends and backends[c.backend]["unavailable"]
+    }
+    return write_report(budget, out, records, skipped, failed, performance)
+
+
+def benchmark(budget: Budget, out: Path, report_only: bool = False, measure: bool = True, **options) -> dict:
+    """Run (or resume) the budget's cells, measure the run-time costs on their checkpoints (`measure`), and
+    write the report; raises if a cell failed, after reporting the others."""
+    check_budget(out, budget)
+    failed = [] if report_only else run_benchmark(budget, out, **options)
+    performance_path = out / PERFORMANCE_FILE
+    if measure and not report_only:
+        write_result(performance_path, performance_report(budget, finished(budget, out), out, BIN))
+    performance = json.loads(performance_path.read_text()) if performance_path.exists() else None
+    result = report(budget, out, failed, performance)
+    logging.info("report: %s", out / "results.md")
+    if failed:
+        raise RuntimeError(f"{len(failed)} cell(s) failed (see their logs under {out / 'runs'}): {failed}")
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    benchmark(
+        BUDGETS[args.budget],
+        args.out,
+        report_only=args.report_only,
+        workers=args.workers,
+        shard=args.shard,
+        device=args.device,
+        models=_models(args.mllm_model),
+    )
+    print((args.out / "results.md").read_text())
+    return 0

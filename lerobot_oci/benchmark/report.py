@@ -1,0 +1,241 @@
+"""Turn finished cells into the paper's tables (markdown), a per-task, per-view bar chart like its Fig. 4
+(PNG) and one JSON file with every number, the commands, versions, seeds and the commit."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from collections import defaultdict
+from dataclasses import asdict
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from lerobot_oci.benchmark.budgets import Budget
+from lerobot_oci.benchmark.cells import EVAL_SEED
+from lerobot_oci.benchmark.variants import VARIANTS
+
+PAPER = {  # Franka Kitchen, 5 tasks x 2 views, success % with (10, 25) demonstrations (paper Tables I, II)
+    "oci": (61.7, 69.4),
+    "oci_no_abs": (54.2, 63.5),
+    "oci_no_rel": (49.6, 57.3),
+    "oci_no_fr": (53.9, 62.3),
+}
+TABLES = {"paper": "Table I: methods", "ablation": "Table II: ablations", "beyond": "Beyond the paper"}
+
+
+def summarise(successes: list[bool], per_seed: dict[int, list[bool]]) -> dict:
+    """Mean success (%), its binomial standard error over the pooled episodes, and the spread over seeds."""
+    n = len(successes)
+    p = sum(successes) / n
+    seed_means = [100 * sum(s) / len(s) for s in per_seed.values()]
+    spread = (
+        math.sqrt(sum((m - 100 * p) ** 2 for m in seed_means) / (len(seed_means) - 1)) if len(seed_means) > 1 else None
+    )
+    return {
+        "mean": 100 * p,
+        "se": 100 * math.sqrt(p * (1 - p) / n),
+        "n_episodes": n,
+        "seeds": sorted(per_seed),
+        "seed_std": spread,
+    }
+
+
+def aggregate(records: list[dict]) -> dict:
+    """rows[row][column] and per-task figures, where a column is (layout, demos) pooled over views and seeds,
+    and per_view[row][(layout, demos, view)][task] feeds the chart."""
+    pooled: dict = defaultdict(lambda: defaultdict(list))
+    seeds: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    per_task: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    per_view: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    for record in records:
+        cell = record["cell"]
+        row = cell["variant"] if cell["backend"] is None else f"{cell['variant']}[{cell['backend']}]"
+        column = f"{cell['layout']}/{cell['demos']}"
+        for task, result in record["per_task"].items():
+            pooled[row][column] += result["successes"]
+            seeds[row][column][cell["seed"]] += result["successes"]
+            per_task[row][column][task] += result["successes"]
+            per_view[row][f"{column}/{cell['view']}"][task] += result["successes"]
+    rows = {}
+    for row, columns in pooled.items():
+        rows[row] = {
+            "columns": {c: summarise(s, seeds[row][c]) for c, s in columns.items()},
+            "per_task": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
+            "per_view": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
+        }
+    return rows
+
+
+def _variant(row: str) -> str:
+    return row.split("[", 1)[0]
+
+
+def _label(row: str) -> str:
+    backend = row[len(_variant(row)) :].strip("[]")
+    return VARIANTS[_variant(row)].label + (f" (`{backend}`)" if backend else "")
+
+
+def _columns(budget: Budget) -> list[str]:
+    return [f"{layout}/{demos}" for layout in budget.layouts for demos in budget.demos]
+
+
+def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
+    columns = _columns(budget)
+    heading = " | ".join(f"{c.split('/')[0]}, {c.split('/')[1]} demos" for c in columns)
+    lines = []
+    if budget.noisy:
+        lines.append(
+            f"**Budget `{budget.name}`: a noisy, shortened run** ({budget.steps} training steps, "
+            f"{len(budget.seeds)} seed(s), {budget.eval_episodes} episodes per task); read differences against "
+            "the standard errors.\n"
+        )
+    lines.append(
+        f"Success % (mean ± binomial standard error over the pooled episodes) averaged over "
+        f"{len(budget.tasks)} tasks, views {', '.join(budget.views)}, seeds {', '.join(map(str, budget.seeds))}; "
+        f"{budget.eval_episodes} evaluation episodes per task and cell. The MLLM backend is named in each row.\n"
+    )
+    for table, title in TABLES.items():
+        table_rows = [
+            r for r in rows if VARIANTS[_variant(r)].table == table or (table != "paper" and _variant(r) == "oci")
+        ]
+        if not table_rows:
+            continue
+        lines += [
+            f"### {title}\n",
+            f"| method | {heading} | paper (10 / 25 demos) |",
+            "|---" * (len(columns) + 2) + "|",
+        ]
+        for row in sorted(table_rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
+            cells = [rows[row]["columns"].get(c) for c in columns]
+            shown = [f"{c['mean']:.1f} ± {c['se']:.1f}" if c else "–" for c in cells]
+            paper = PAPER.get(_variant(row))
+            lines.append(f"| {_label(row)} | {' | '.join(shown)} | {f'{paper[0]} / {paper[1]}' if paper else '–'} |")
+        lines.append("")
+    lines += ["### Per task\n"]
+    for column in columns:
+        lines += [
+            f"{column.split('/')[0]} layout, {column.split('/')[1]} demos:\n",
+            f"| method | {' | '.join(budget.tasks)} |",
+            "|---" * (len(budget.tasks) + 1) + "|",
+        ]
+        for row in sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
+            tasks = rows[row]["per_task"].get(column, {})
+            shown = [f"{tasks[t]['mean']:.0f} ± {tasks[t]['se']:.0f}" if t in tasks else "–" for t in budget.tasks]
+            lines.append(f"| {_label(row)} | {' | '.join(shown)} |")
+        lines.append("")
+    if skipped:
+        lines.append("Not run: " + "; ".join(f"`{k}` ({v})" for k, v in sorted(skipped.items())) + "\n")
+    return "\n".join(lines)
+
+
+def chart(budget: Budget, rows: dict, path: Path) -> None:
+    """Fig. 4's layout: per task, one bar per method, for every (layout, view, demos) panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    panels = [(c, v) for c in _columns(budget) for v in budget.views]
+    ordered = sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(11, 3.2 * len(panels)), squeeze=False)
+    width = 0.8 / max(1, len(ordered))
+    x = np.arange(len(budget.tasks))
+    for ax, (column, view) in zip(axes[:, 0], panels, strict=True):
+        for i, row in enumerate(ordered):
+            figures = rows[row]["per_view"].get(f"{column}/{view}", {})
+            means = [figures[t]["mean"] if t in figures else 0.0 for t in budget.tasks]
+            errors = [figures[t]["se"] if t in figures else 0.0 for t in budget.tasks]
+            ax.bar(
+                x + (i - (len(ordered) - 1) / 2) * width,
+                means,
+                width,
+                yerr=errors,
+                capsize=2,
+                label=_label(row).replace("`", ""),
+            )
+        layout, demos = column.split("/")
+        ax.set_title(f"{layout} layout, {view} view, {demos} demos" + (" (noisy quick budget)" if budget.noisy else ""))
+        ax.set_xticks(x, [t.replace("_", " ") for t in budget.tasks])
+        ax.set_ylabel("success %")
+        ax.set_ylim(0, 105)
+    axes[0, 0].legend(fontsize=7, ncol=3, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def provenance() -> dict:
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True
+        )
+        git = {"commit": commit.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.CalledProcessError):
+        git = {"commit": None, "dirty": None}
+    packages = ("lerobot", "lerobot_policy_oci", "torch", "transformers", "mujoco", "gymnasium_robotics")
+    return {
+        **git,
+        "versions": {name: _version(name) for name in packages} | {"python": platform.python_version()},
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
+        "command": " ".join(sys.argv),
+    }
+
+
+def _version(name: str) -> str | None:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def performance_markdown(performance: dict) -> str:
+    lines = [
+        "### Run-time costs\n",
+        "| | first frame (MLLM included) | select_action per step, median / p95 |",
+        "|---|---|---|",
+    ]
+    for name, figures in performance.get("latency", {}).items():
+        lines.append(
+            f"| {name.replace('_', ' ')} (`{figures['row']}`) | {figures['first_frame_ms']:.0f} ms | "
+            f"{figures['step_median_ms']:.1f} / {figures['step_p95_ms']:.1f} ms |"
+        )
+    memory = performance.get("eval_memory", {})
+    if memory:
+        lines += ["", "| lerobot-eval peak resident memory | MiB |", "|---|---|"]
+        lines += [f"| {name.replace('_', ' ')} | {m['peak_rss_mib']:.0f} |" for name, m in memory.items()]
+    throughput = performance.get("train_samples_per_s", {})
+    if throughput:
+        lines += ["", "| training throughput (median over cells) | samples/s |", "|---|---|"]
+        lines += [f"| {VARIANTS[v].label} | {s:.0f} |" for v, s in throughput.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(
+    budget: Budget, out: Path, records: list[dict], skipped: dict[str, str], failed: list[str], performance: dict | None
+) -> dict:
+    """results.md, results.png and results.json in `out`; the JSON's content."""
+    rows = aggregate(records)
+    report = {
+        "budget": asdict(budget),
+        "noisy": budget.noisy,
+        "eval_seed": EVAL_SEED,
+        **provenance(),
+        "rows": rows,
+        "cells": sorted(records, key=lambda r: r["key"]),
+        "skipped": skipped,
+        "failed": failed,
+        "performance": performance,
+    }
+    (out / "results.json").write_text(json.dumps(report, indent=1))
+    text = markdown(budget, rows, skipped) + (f"\n{performance_markdown(performance)}" if performance else "")
+    (out / "results.md").write_text(text)
+    if rows:
+        chart(budget, rows, out / "results.png")
+    return report

@@ -1,0 +1,228 @@
+"""Run a benchmark budget: record the datasets, annotate them once per backend, then train and evaluate
+every cell with LeRobot's own CLIs, saving each finished cell at once so a rerun resumes."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lerobot_oci.benchmark.budgets import LAYOUT_NOISE, Budget
+from lerobot_oci.benchmark.cells import (
+    Cell,
+    cell_record,
+    dataset_name,
+    eval_command,
+    final_loss,
+    successes_per_task,
+    train_command,
+    write_result,
+)
+from lerobot_oci.benchmark.performance import train_throughput
+from lerobot_oci.benchmark.variants import backends_for, resolve_variants
+
+COMPLETE_MARKER = ".benchmark_complete"
+BACKENDS_FILE = "backends.json"
+BIN = Path(sys.executable).parent
+
+
+class CellFailed(RuntimeError):
+    """A LeRobot command of one cell exited non-zero; the message ends with its log's tail."""
+
+
+@dataclass
+class Layout:
+    """Where a benchmark run keeps its parts."""
+
+    out: Path
+
+    def data(self, layout: str, view: str) -> Path:
+        return self.out / "data" / dataset_name(layout, view)
+
+    def run(self, cell: Cell) -> Path:
+        return self.out / "runs" / cell.key
+
+    def result(self, cell: Cell) -> Path:
+        return self.out / "cells" / f"{cell.key}.json"
+
+
+@dataclass
+class BackendInfo:
+    """What the cells need to know of a backend once it has annotated the datasets."""
+
+    embedding_dim: int | None = None
+    unavailable: str | None = None
+    flags: list[str] = field(default_factory=list)
+
+
+def plan(budget: Budget) -> list[Cell]:
+    """Every cell of the budget, in a stable order."""
+    cells = []
+    for variant in resolve_variants(list(budget.variants)):
+        for backend in backends_for(variant, list(budget.backends)):
+            for layout in budget.layouts:
+                for view in budget.views:
+                    for demos in budget.demos:
+                        for seed in budget.seeds:
+                            cells.append(Cell(variant.name, backend, layout, view, demos, seed))
+    return cells
+
+
+def record_datasets(budget: Budget, layout: Layout, workers: int) -> None:
+    """One single-view dataset per (layout, view) with the most demonstrations any cell uses; PNG frames
+    (not video) because every training step decodes a batch of them."""
+    from lerobot_oci.data.record_kitchen import record_kitchen
+
+    for kitchen_layout in budget.layouts:
+        for view in budget.views:
+            root = layout.data(kitchen_layout, view)
+            if (root / COMPLETE_MARKER).exists():
+                continue
+            if root.exists():
+                shutil.rmtree(root)  # an interrupted recording is redone
+            logging.info("recording %s", root)
+            record_kitchen(
+                root,
+                tasks=",".join(budget.tasks),
+                episodes_per_task=max(budget.demos),
+                repo_id=f"local/{dataset_name(kitchen_layout, view)}",
+                camera_views=view,
+                image_size=budget.image_size,
+                layout_noise=LAYOUT_NOISE[kitchen_layout],
+                workers=workers,
+                use_videos=False,
+            )
+            (root / COMPLETE_MARKER).touch()
+
+
+def prepare_backends(budget: Budget, layout: Layout, models: dict[str, str]) -> dict[str, BackendInfo]:
+    """Annotate every dataset once per backend the budget's variants use. A backend that cannot load (no
+    weights on this machine) is reported as unavailable, and its cells are skipped with that reason."""
+    from lerobot_oci.annotations import annotate_dataset
+    from lerobot_oci.mllm import MLLMConfig, make_backend
+
+    wanted = {v.fixed_backend for v in resolve_variants(list(budget.variants)) if v.fixed_backend}
+    wanted |= {b for b in budget.backends if any(v.uses_mllm for v in resolve_variants(list(budget.variants)))}
+    infos = {}
+    for name in sorted(wanted):
+        config = MLLMConfig(backend=name, **({"model": models[name]} if name in models else {}))
+        info = BackendInfo(flags=[f"--policy.mllm.model={models[name]}"] if name in models else [])
+        try:
+            backend = make_backend(config)
+            info.embedding_dim = backend.embedding_dim
+            for kitchen_layout in budget.layouts:
+                for view in budget.views:
+                    annotate_dataset(layout.data(kitchen_layout, view), config, backend=backend)
+        except (OSError, ValueError, ImportError) as error:
+            info.unavailable = f"{type(error).__name__}: {error}"
+            logging.warning("backend %s is unavailable, its cells are skipped: %s", name, info.unavailable)
+        infos[name] = info
+    return infos
+
+
+def _run_logged(command: list[str], log: Path, threads: int) -> str:
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    env.setdefault("MUJOCO_GL", "egl")
+    with log.open("w") as handle:
+        done = subprocess.run([str(BIN / command[0]), *command[1:]], stdout=handle, stderr=subprocess.STDOUT, env=env)
+    text = log.read_text(errors="replace")
+    if done.returncode != 0:
+        raise CellFailed(f"{' '.join(command[:1])} failed ({log}):\n{text[-3000:]}")
+    return text
+
+
+def run_cell(
+    cell: Cell, budget: Budget, layout: Layout, backend: BackendInfo | None, device: str, threads: int
+) -> dict:
+    """Train and evaluate one cell from scratch (an unfinished earlier attempt is removed first)."""
+    run = layout.run(cell)
+    if run.exists():
+        shutil.rmtree(run)
+    run.mkdir(parents=True)
+    data = layout.data(cell.layout, cell.view)
+    embedding_dim = backend.embedding_dim if backend else None
+    train = train_command(cell, budget, data, run / "train", embedding_dim, device) + (backend.flags if backend else [])
+    start = time.monotonic()
+    train_log = _run_logged(train, run / "train.log", threads)
+    train_seconds = time.monotonic() - start
+    checkpoint = run / "train" / "checkpoints" / "last" / "pretrained_model"
+    evaluate = eval_command(cell, budget, checkpoint, run / "eval", device)
+    start = time.monotonic()
+    _run_logged(evaluate, run / "eval.log", threads)
+    eval_seconds = time.monotonic() - start
+    eval_info = json.loads((run / "eval" / "eval_info.json").read_text())
+    record = cell_record(
+        cell,
+        successes_per_task(eval_info),
+        train_seconds=round(train_seconds, 1),
+        eval_seconds=round(eval_seconds, 1),
+        final_loss=final_loss(train_log),
+        train_samples_per_s=train_throughput(train_log, budget.batch_size),
+        commands={"train": " ".join(train), "eval": " ".join(evaluate)},
+        checkpoint=str(checkpoint),
+    )
+    write_result(layout.result(cell), record)
+    return record
+
+
+def run_benchmark(
+    budget: Budget,
+    out: Path,
+    *,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    device: str = "cpu",
+    models: dict[str, str] | None = None,
+) -> list[str]:
+    """Run (or resume) every cell of this shard; the keys of the cells that failed (already logged)."""
+    out = Path(out)
+    layout = Layout(out)
+    record_datasets(budget, layout, workers=max(2, workers))
+    backends = prepare_backends(budget, layout, models or {})
+    write_result(out / BACKENDS_FILE, {name: asdict(info) for name, info in backends.items()})
+    index, count = shard
+    cells = plan(budget)[index::count]
+    todo = [c for c in cells if not layout.result(c).exists() and not _unavailable(c, backends)]
+    skipped = [c for c in cells if _unavailable(c, backends)]
+    for cell in skipped:
+        logging.warning("skipping %s: backend %s unavailable", cell.key, cell.backend)
+    logging.info(
+        "%d cells in this shard: %d done, %d to run, %d skipped",
+        len(cells),
+        len(cells) - len(todo) - len(skipped),
+        len(todo),
+        len(skipped),
+    )
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    failed = []
+    with (
+        ThreadPoolExecutor(max_workers=workers) as pool,
+        tqdm(total=len(todo), desc="benchmark cells", unit="cell") as bar,
+    ):
+        futures = {
+            pool.submit(run_cell, cell, budget, layout, backends.get(cell.backend), device, threads): cell
+            for cell in todo
+        }
+        for future in as_completed(futures):
+            cell = futures[future]
+            try:
+                record = future.result()
+                bar.set_postfix_str(f"{cell.key}: {record['success_rate']:.0%}")
+            except CellFailed as error:
+                logging.error("cell %s failed: %s", cell.key, error)
+                failed.append(cell.key)
+            bar.update()
+    return failed
+
+
+def _unavailable(cell: Cell, backends: dict[str, BackendInfo]) -> bool:
+    return cell.backend is not None and backends[cell.backend].unavailable is not None

@@ -1,0 +1,150 @@
+"""The benchmark: its grid, its statistics, its report, and a shortened end-to-end run through stock
+`lerobot-train` and `lerobot-eval` (record, annotate, train, evaluate per task, resume, report)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
+from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
+from lerobot_oci.benchmark.command import check_budget
+from lerobot_oci.benchmark.report import aggregate, markdown, summarise
+from lerobot_oci.benchmark.runner import plan
+
+TINY_POLICY = (
+    "--policy.image_encoder=resnet18",
+    "--policy.image_encoder_weights=null",
+    "--policy.dim_model=32",
+    "--policy.attention_rates=[1,2,4,8]",
+    "--policy.head_hidden_dim=64",
+    "--policy.tokenizer_max_length=96",
+)
+
+
+def _budget(**changes) -> Budget:
+    base = Budget(
+        name="smoke",
+        tasks=("light_switch", "bottom_burner"),
+        views=("left",),
+        layouts=("fixed",),
+        demos=(1,),
+        seeds=(0,),
+        variants=("plain", "oci", "oci_no_fr", "blip2"),
+        backends=("tiny", "sim"),
+        steps=2,
+        batch_size=4,
+        eval_episodes=1,
+        eval_batch_size=1,
+        image_size=32,
+        num_workers=0,
+        noisy=True,
+        train_flags=TINY_POLICY,
+        eval_flags=("--env.episode_length=3",),
+    )
+    return base.with_overrides(**changes)
+
+
+def test_the_grid_pairs_each_variant_with_the_backends_it_can_use():
+    keys = [cell.key for cell in plan(_budget())]
+    assert keys == [
+        "plain-none-fixed-left-1demos-seed0",
+        "oci-tiny-fixed-left-1demos-seed0",  # feature reuse needs an embedding: no oci[sim]
+        "oci_no_fr-tiny-fixed-left-1demos-seed0",
+        "oci_no_fr-sim-fixed-left-1demos-seed0",
+        "blip2-blip2-fixed-left-1demos-seed0",
+    ]
+    full = plan(BUDGETS["full"])
+    assert len({c.key for c in full}) == len(full)
+    assert {c.demos for c in full} == {10, 25} and {c.view for c in full} == {"left", "right"}
+    assert {c.layout for c in full} == {"fixed", "moved"} and {c.seed for c in full} == {0, 1, 2}
+    with pytest.raises(ValueError, match="unknown benchmark variant"):
+        plan(_budget(variants=("oci", "bogus")))
+
+
+def test_statistics_pool_episodes_and_report_the_spread_over_seeds():
+    figures = summarise([True] * 6 + [False] * 4, {0: [True] * 4 + [False], 1: [True] * 2 + [False] * 3})
+    assert figures["mean"] == pytest.approx(60.0)
+    assert figures["se"] == pytest.approx(100 * (0.6 * 0.4 / 10) ** 0.5)
+    assert figures["seed_std"] == pytest.approx((2 * 20.0**2) ** 0.5)  # seeds at 80 % and 40 %
+    assert summarise([True, False], {0: [True, False]})["seed_std"] is None
+
+
+def test_report_tables_follow_the_paper_layout():
+    budget = _budget(demos=(10, 25))
+    records = [
+        cell_record(
+            Cell("oci", "tiny", "fixed", "left", demos, 0),
+            {"light_switch": [True, True], "bottom_burner": [True, False]},
+        )
+        for demos in (10, 25)
+    ] + [
+        cell_record(
+            Cell("plain", None, "fixed", "left", 10, 0),
+            {"light_switch": [False, False], "bottom_burner": [True, False]},
+        )
+    ]
+    rows = aggregate(records)
+    assert rows["oci[tiny]"]["columns"]["fixed/10"]["mean"] == pytest.approx(75.0)
+    assert rows["plain"]["per_task"]["fixed/10"]["bottom_burner"]["mean"] == pytest.approx(50.0)
+    text = markdown(budget, rows, {"blip2-blip2-fixed-left-10demos-seed0": "no weights"})
+    assert "| OCI (`tiny`) | 75.0 ± 21.7 | 75.0 ± 21.7 | 61.7 / 69.4 |" in text
+    assert "| Plain instruction | 25.0 ± 21.7 | – | – |" in text
+    assert "noisy" in text and "no weights" in text
+
+
+def test_eval_info_without_tasks_and_logs_are_read_strictly():
+    assert successes_per_task({"per_task": [{"task_group": "microwave", "metrics": {"successes": [1, 0]}}]}) == {
+        "microwave": [True, False]
+    }
+    with pytest.raises(ValueError, match="split_tasks"):
+        successes_per_task({"per_task": []})
+    assert final_loss("step:10 loss:0.873 grdn:0.8\nstep:20 loss:6.5e-02 grdn") == pytest.approx(0.065)
+
+
+def test_a_folder_holds_one_budget(tmp_path):
+    check_budget(tmp_path, _budget())
+    check_budget(tmp_path, _budget())
+    with pytest.raises(ValueError, match=r"other settings \(steps\); use another --out"):
+        check_budget(tmp_path, _budget(steps=3))
+
+
+@pytest.mark.slow
+def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
+    """Two tasks, one demonstration each, 32 px, two training steps, one episode per task: every cell through
+    `lerobot-train` and `lerobot-eval`, BLIP-2 skipped for want of weights, then a rerun that trains nothing."""
+    out = tmp_path / "bench"
+    result = benchmark(_budget(), out, workers=2)
+    keys = {cell["key"] for cell in result["cells"]}
+    assert keys == {
+        "plain-none-fixed-left-1demos-seed0",
+        "oci-tiny-fixed-left-1demos-seed0",
+        "oci_no_fr-tiny-fixed-left-1demos-seed0",
+        "oci_no_fr-sim-fixed-left-1demos-seed0",
+    }
+    assert "blip2-blip2-fixed-left-1demos-seed0" in result["skipped"]
+    for cell in result["cells"]:
+        assert set(cell["per_task"]) == {"light_switch", "bottom_burner"}
+        assert cell["n_episodes"] == 2 and cell["final_loss"] is not None
+        assert cell["success_rate"] == 0.0, "three steps cannot finish a Kitchen task"
+    oci_log = (out / "runs" / "oci-tiny-fixed-left-1demos-seed0" / "eval.log").read_text()
+    assert oci_log.count("OCI augment: episode") == 2, "the MLLM is asked once per evaluation episode"
+    for name in ("results.md", "results.png", "results.json"):
+        assert (out / name).stat().st_size > 0
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["commit"] and saved["versions"]["lerobot"] == "0.6.1" and saved["noisy"]
+    assert "OCI w/o feature reuse (`sim`)" in (out / "results.md").read_text()
+
+    performance = saved["performance"]
+    assert set(performance["latency"]) == {"feature_reuse", "no_feature_reuse"}
+    assert (
+        performance["latency"]["feature_reuse"]["first_frame_ms"]
+        > performance["latency"]["feature_reuse"]["step_median_ms"]
+    )
+    assert set(performance["eval_memory"]) == {"offload_false", "offload_true"}
+    assert "Run-time costs" in (out / "results.md").read_text()
+
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()}
+    benchmark(_budget(), out, workers=2, measure=False)
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()} == before, "finished cells are skipped"

@@ -1,0 +1,109 @@
+"""The benchmark's policy switches: camera choice, no language (R3M-style), the trunk's feature cache,
+last-stage fine-tuning, DrQ random shift and ACT's temporal ensembling."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import raw_batch, tiny_config_kwargs
+
+from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
+from lerobot_oci.augmentation import random_shift
+
+STATS = {
+    "observation.state": {"mean": torch.zeros(9), "std": torch.ones(9)},
+    "action": {"mean": torch.zeros(9), "std": torch.ones(9)},
+}
+
+
+def _policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object]:
+    torch.manual_seed(0)
+    config = OCIConfig(**{**tiny_config_kwargs(tiny_t5), **overrides})
+    preprocessor, _ = make_oci_pre_post_processors(config, STATS)
+    return OCIPolicy(config), preprocessor
+
+
+def test_cameras_keep_only_the_chosen_view(tiny_t5):
+    policy, preprocessor = _policy(tiny_t5, cameras=["left"])
+    assert policy.camera_keys == ["observation.images.left"]
+    assert "observation.images.right" not in policy.config.input_features
+    batch = preprocessor(raw_batch())
+    without_right = {k: v for k, v in batch.items() if k != "observation.images.right"}
+    torch.testing.assert_close(policy.predict_action_chunk(without_right), policy.predict_action_chunk(batch))
+    with pytest.raises(ValueError, match=r"cameras \['observation.images.top'\] are not among the inputs"):
+        _policy(tiny_t5, cameras=["top"])
+
+
+def test_without_language_the_instruction_changes_nothing(tiny_t5):
+    policy, preprocessor = _policy(tiny_t5, use_language=False)
+    assert policy.text_encoder is None
+    first = policy.predict_action_chunk(preprocessor(raw_batch(tasks=["open the microwave", "slide the door"])))
+    second = policy.predict_action_chunk(preprocessor(raw_batch(tasks=["turn the knob", "flip the switch"])))
+    torch.testing.assert_close(first, second, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="use_language=false never reads"):
+        OCIConfig(**tiny_config_kwargs(tiny_t5), use_language=False, augment_instruction=True, mllm={"backend": "sim"})
+
+
+def test_feature_cache_gives_the_same_loss_and_skips_the_trunk(tiny_t5):
+    cached, preprocessor = _policy(tiny_t5, cache_image_features=True)
+    plain, _ = _policy(tiny_t5)
+    calls = []
+    cached.image_encoder.backbone.register_forward_hook(lambda *args: calls.append(1))
+    batch = preprocessor(raw_batch())
+    cached.train(), plain.train()
+    for _ in range(3):
+        torch.testing.assert_close(cached.forward(batch)[0], plain.forward(batch)[0])
+    assert len(calls) == 1, "the second and third steps read the cached trunk features"
+    assert len(cached.image_encoder._cache) == 4  # 2 samples x 2 views
+    cached.eval()
+    cached.predict_action_chunk(batch)
+    assert len(calls) == 2, "inference never reads the cache"
+    with pytest.raises(ValueError, match="cannot be combined with freeze_image_encoder=false or random_shift"):
+        OCIConfig(**tiny_config_kwargs(tiny_t5), cache_image_features=True, random_shift=4)
+
+
+def test_finetune_last_stage_trains_only_that_stage(tiny_t5):
+    policy, preprocessor = _policy(tiny_t5, finetune_last_stage=True, cache_image_features=True)
+    backbone = policy.image_encoder.backbone
+    trainable = {name for name, p in backbone.named_parameters() if p.requires_grad}
+    assert trainable and all(name.startswith("model.layer4.") for name in trainable)
+    loss, _ = policy.forward(preprocessor(raw_batch()))
+    loss.backward()
+    assert backbone.model.layer4[0].conv1.weight.grad.abs().sum() > 0
+    assert backbone.model.layer3[0].conv1.weight.grad is None
+    assert len(policy.get_optim_params()) == 2, "the last stage learns at optimizer_lr_backbone"
+
+
+def test_random_shift_moves_each_image_by_at_most_pad_pixels():
+    images = torch.rand(16, 3, 12, 12)
+    shifted = random_shift(images, 2, torch.Generator().manual_seed(0))
+    assert not torch.equal(shifted, images)
+    for original, moved in zip(images, shifted, strict=True):
+        found = [
+            (dy, dx)
+            for dy in range(-2, 3)
+            for dx in range(-2, 3)
+            if torch.equal(moved[:, 2:-2, 2:-2], original[:, 2 + dy : 10 + dy, 2 + dx : 10 + dx])
+        ]
+        assert found, "every shifted image is the original moved by an integer offset within the pad"
+
+
+def test_random_shift_applies_in_training_only(tiny_t5):
+    policy, preprocessor = _policy(tiny_t5, random_shift=4)
+    batch = preprocessor(raw_batch())
+    policy.eval()
+    torch.testing.assert_close(policy.predict_action_chunk(batch), policy.predict_action_chunk(batch))
+    policy.train()
+    assert policy.forward(batch)[0] != policy.forward(batch)[0]
+
+
+def test_temporal_ensembling_averages_the_chunks_predicted_for_a_step(tiny_t5):
+    policy, preprocessor = _policy(tiny_t5, chunk_size=3, n_action_steps=1, temporal_ensemble_coeff=0.0)
+    batches = [preprocessor(raw_batch(seed=seed)) for seed in range(3)]
+    chunks = [policy.predict_action_chunk(b) for b in batches]
+    policy.reset()
+    actions = [policy.select_action(b) for b in batches]
+    torch.testing.assert_close(actions[0], chunks[0][:, 0])
+    torch.testing.assert_close(actions[2], (chunks[0][:, 2] + chunks[1][:, 1] + chunks[2][:, 0]) / 3)
+    with pytest.raises(ValueError, match="needs n_action_steps=1"):
+        OCIConfig(**tiny_config_kwargs(tiny_t5), chunk_size=3, n_action_steps=2, temporal_ensemble_coeff=0.01)
