@@ -3,13 +3,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import pytest
 
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
-from lerobot_oci.benchmark.command import check_budget
+from lerobot_oci.benchmark.command import _models, check_budget
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan
 
@@ -148,3 +149,14 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     before = {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()}
     benchmark(_budget(), out, workers=2, measure=False)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()} == before, "finished cells are skipped"
+
+
+def test_the_command_refuses_bad_shards_and_model_pairs(tmp_path):
+    from lerobot_oci.cli import main
+
+    with pytest.raises(SystemExit) as error:
+        main(["benchmark", "--out", str(tmp_path), "--shard", "2/2"])
+    assert error.value.code == 2
+    with pytest.raises(argparse.ArgumentTypeError, match="backend=model"):
+        _models(["blip2"])
+    assert _models(["blip2=Salesforce/blip2-opt-2.7b"]) == {"blip2": "Salesforce/blip2-opt-2.7b"}

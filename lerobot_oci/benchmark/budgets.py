@@ -1,9 +1,10 @@
 """How much of the benchmark to run: the grid of cells and the training and evaluation effort per cell.
 
 `quick` fits 2 CPU cores in under an hour: one view, the fixed layout, 25 demonstrations, one seed, four
-variants and 1000 training steps, so its numbers are noisy and every output says so. `full` is the protocol (both views, both layouts, 10 and 25
-demonstrations, three seeds, every variant, 50 evaluation episodes per task): days of CPU, hours on a GPU,
-run cell by cell (each finished cell is saved; a rerun skips it; `--workers` and `--shard` split the grid).
+variants (five cells with the two backends) and 1000 training steps, so its numbers are noisy and every output
+says so. `full` is the protocol (both views, both layouts, 10 and 25 demonstrations, three seeds, every
+variant, 50 evaluation episodes per task): weeks of CPU, a day or two on a GPU, run cell by cell (each finished
+cell is saved; a rerun skips it; `--workers` and `--shard` split the grid).
 """
 
 from __future__ import annotations

@@ -99,11 +99,11 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
         f"{budget.eval_episodes} evaluation episodes per task and cell. The MLLM backend is named in each row.\n"
     )
     for table, title in TABLES.items():
-        table_rows = [
-            r for r in rows if VARIANTS[_variant(r)].table == table or (table != "paper" and _variant(r) == "oci")
-        ]
-        if not table_rows:
+        own = [r for r in rows if VARIANTS[_variant(r)].table == table]
+        if not own:
             continue
+        reference = [r for r in rows if table != "paper" and _variant(r) == "oci"]  # OCI heads the other tables
+        table_rows = own + reference
         lines += [
             f"### {title}\n",
             f"| method | {heading} | paper (10 / 25 demos) |",

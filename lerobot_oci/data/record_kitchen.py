@@ -238,6 +238,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layout-noise", type=float, default=0.0, help="move the kitchen by up to ± this (m)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--images", action="store_true", help="store frames as PNG images, not video (faster to read in training)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -251,6 +254,7 @@ def run(args: argparse.Namespace) -> int:
         layout_noise=args.layout_noise,
         seed=args.seed,
         workers=args.workers,
+        use_videos=not args.images,
     )
     print(report.summary())
     return 0

@@ -38,9 +38,7 @@ class Blip2Backend(PretrainedBackend):
         return model_config.text_config.hidden_size
 
     def answer(self, image: np.ndarray, instruction: str) -> tuple[str, torch.Tensor]:
-        inputs = self.processor(images=image, text=blip2_question(instruction), return_tensors="pt")
-        inputs = {key: value.to(self.model.device) for key, value in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(self.model.dtype)
+        inputs = self.on_model(self.processor(images=image, text=blip2_question(instruction), return_tensors="pt"))
         tokenizer = self.processor.tokenizer
         sequence = self.model.generate(
             **inputs,

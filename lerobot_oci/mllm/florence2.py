@@ -83,10 +83,7 @@ class Florence2Backend(PretrainedBackend):
 
     def _prompt_inputs(self, image: np.ndarray, instruction: str) -> dict[str, torch.Tensor]:
         """The processor's inputs (image tokens, BOS, prompt, EOS) on the model's device and dtype."""
-        inputs = self.processor(images=image, text=grounding_prompt(instruction), return_tensors="pt")
-        inputs = {key: value.to(self.model.device) for key, value in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(self.model.dtype)
-        return inputs
+        return self.on_model(self.processor(images=image, text=grounding_prompt(instruction), return_tensors="pt"))
 
     def answer(self, image: np.ndarray, instruction: str) -> tuple[str, torch.Tensor]:
         """The grounding answer with its special tokens (the location tokens are special tokens), and the final

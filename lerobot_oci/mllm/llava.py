@@ -113,10 +113,7 @@ class LlavaBackend(PretrainedBackend):
 
     def _prompt_inputs(self, image: np.ndarray, question: str) -> dict[str, torch.Tensor]:
         """The processor's inputs (image tokens expanded, BOS added) on the model's device and dtype."""
-        inputs = self.processor(images=image, text=self.prompt(question), return_tensors="pt")
-        inputs = {key: value.to(self.model.device) for key, value in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(self.model.dtype)
-        return inputs
+        return self.on_model(self.processor(images=image, text=self.prompt(question), return_tensors="pt"))
 
     def answer(self, image: np.ndarray, instruction: str) -> tuple[str, torch.Tensor]:
         inputs = self._prompt_inputs(image, rewrite_prompt(instruction))

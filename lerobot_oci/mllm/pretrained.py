@@ -12,6 +12,7 @@ import abc
 import contextlib
 import ctypes
 import gc
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -59,6 +60,12 @@ class PretrainedBackend(MLLMBackend):
         if self.model is None:
             self.model, self.processor = self.load(self.model_ref)
             self.model.to(self.config.device).eval()
+
+    def on_model(self, inputs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A processor's outputs on the loaded model's device, the pixel values in its dtype."""
+        moved = {key: value.to(self.model.device) for key, value in inputs.items()}
+        moved["pixel_values"] = moved["pixel_values"].to(self.model.dtype)
+        return moved
 
     def offload(self) -> None:
         """Drop the model; on glibc also hand the freed heap back to the system, which `free` alone keeps."""
