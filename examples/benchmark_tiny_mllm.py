@@ -29,9 +29,8 @@ import numpy as np
 
 from lerobot_oci.annotations import ask_backend
 from lerobot_oci.data.tuning import ParaphraseGrammar, load_tuning_samples
-from lerobot_oci.envs.kitchen.scene import box_iou
 from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import AugmentedInstruction
+from lerobot_oci.instruction import AugmentedInstruction, box_iou
 from lerobot_oci.mllm import MLLMConfig, make_backend
 
 TARGETS = {"mean_iou": 0.70, "direction_accuracy": 0.95, "parse_rate": 0.99}

@@ -88,7 +88,7 @@ def test_show_draws_the_first_frame_with_its_boxes(kitchen_demos, tmp_path, caps
 def test_randomised_scenes_move_cameras_and_objects_and_keep_boxes_exact():
     from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
     from lerobot_oci.envs.kitchen.randomise import SceneRandomisation, SceneRandomiser
-    from lerobot_oci.envs.kitchen.scene import box_iou
+    from lerobot_oci.instruction import box_iou
 
     env = FrankaKitchenEnv(task="all", image_size=96)
     try:

@@ -34,6 +34,7 @@ from lerobot_oci.instruction import (
     Box,
     GroundedObject,
     InstructionFormatError,
+    box_iou,
     relative_direction,
 )
 from lerobot_oci.mllm.prompts import referring_prompt
@@ -487,12 +488,6 @@ def load_tiny_vlm(path: str | Path) -> tuple[TinyVLM, TinyVocabulary]:
 
 
 # Evaluation ---------------------------------------------------------------------------------------------------
-
-
-def box_iou(a: Box, b: Box) -> float:
-    inter = max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else float(a == b)
 
 
 def predict(
