@@ -69,9 +69,8 @@ def finished(budget: Budget, out: Path) -> list[dict]:
     return [json.loads(layout.result(c).read_text()) for c in plan(budget) if layout.result(c).exists()]
 
 
-def report(budget: Budget, out: Path, failed: list[str], performance: dict | None) -> dict:
+def report(budget: Budget, out: Path, records: list[dict], failed: list[str], performance: dict | None) -> dict:
     cells: list[Cell] = plan(budget)
-    records = finished(budget, out)
     backends = json.loads((out / BACKENDS_FILE).read_text()) if (out / BACKENDS_FILE).exists() else {}
     skipped = {
         c.key: backends[c.backend]["unavailable"]
@@ -86,11 +85,12 @@ def benchmark(budget: Budget, out: Path, report_only: bool = False, measure: boo
     write the report; raises if a cell failed, after reporting the others."""
     check_budget(out, budget)
     failed = [] if report_only else run_benchmark(budget, out, **options)
+    records = finished(budget, out)
     performance_path = out / PERFORMANCE_FILE
     if measure and not report_only:
-        write_result(performance_path, performance_report(budget, finished(budget, out), out, BIN))
+        write_result(performance_path, performance_report(budget, records, out, BIN))
     performance = json.loads(performance_path.read_text()) if performance_path.exists() else None
-    result = report(budget, out, failed, performance)
+    result = report(budget, out, records, failed, performance)
     logging.info("report: %s", out / "results.md")
     if failed:
         raise RuntimeError(f"{len(failed)} cell(s) failed (see their logs under {out / 'runs'}): {failed}")

@@ -9,13 +9,15 @@ import re
 import statistics
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import psutil
 import torch
 
-from lerobot_oci.benchmark.budgets import LAYOUT_NOISE
+from lerobot_oci.benchmark.budgets import LAYOUT_NOISE, Budget
+from lerobot_oci.benchmark.cells import Cell, eval_command
 
 PERFORMANCE_FILE = "performance.json"
 
@@ -114,12 +116,8 @@ def _first(records: list[dict], variant: str, backend: str | None = None) -> dic
     return min(found, key=lambda r: r["key"]) if found else None
 
 
-def performance_report(budget, records: list[dict], out: Path, bin_dir: Path, steps: int = 30) -> dict:
+def performance_report(budget: Budget, records: list[dict], out: Path, bin_dir: Path, steps: int = 30) -> dict:
     """Figures from the first OCI cell (feature reuse) and its no-feature-reuse twin (or the plain policy)."""
-    from dataclasses import replace
-
-    from lerobot_oci.benchmark.cells import Cell, eval_command
-
     report: dict = {"train_samples_per_s": summarise_throughput(records), "latency": {}, "eval_memory": {}}
     with_fr = _first(records, "oci")
     without_fr = (_first(records, "oci_no_fr", with_fr["cell"]["backend"]) if with_fr else None) or _first(

@@ -15,7 +15,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from lerobot_oci.benchmark.budgets import Budget
-from lerobot_oci.benchmark.cells import EVAL_SEED
+from lerobot_oci.benchmark.cells import EVAL_SEED, Cell
 from lerobot_oci.benchmark.variants import VARIANTS
 
 PAPER = {  # Franka Kitchen, 5 tasks x 2 views, success % with (10, 25) demonstrations (paper Tables I, II)
@@ -53,7 +53,7 @@ def aggregate(records: list[dict]) -> dict:
     per_view: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for record in records:
         cell = record["cell"]
-        row = cell["variant"] if cell["backend"] is None else f"{cell['variant']}[{cell['backend']}]"
+        row = Cell(**cell).row
         column = f"{cell['layout']}/{cell['demos']}"
         for task, result in record["per_task"].items():
             pooled[row][column] += result["successes"]

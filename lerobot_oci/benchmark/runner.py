@@ -110,8 +110,9 @@ def prepare_backends(budget: Budget, layout: Layout, models: dict[str, str]) -> 
     from lerobot_oci.annotations import annotate_dataset
     from lerobot_oci.mllm import MLLMConfig, make_backend
 
-    wanted = {v.fixed_backend for v in resolve_variants(list(budget.variants)) if v.fixed_backend}
-    wanted |= {b for b in budget.backends if any(v.uses_mllm for v in resolve_variants(list(budget.variants)))}
+    variants = resolve_variants(list(budget.variants))
+    wanted = {v.fixed_backend for v in variants if v.fixed_backend}
+    wanted |= {b for b in budget.backends if any(v.uses_mllm for v in variants)}
     infos = {}
     for name in sorted(wanted):
         config = MLLMConfig(backend=name, **({"model": models[name]} if name in models else {}))
