@@ -13,7 +13,9 @@ Two held-out conditions:
 
 Printed per backend and condition: mean IoU of the referred object's box (0 for an unusable answer), direction
 accuracy, the share of answers that parse, the share that keep the user's words, and the median latency of one
-augmentation (CPU).
+augmentation (CPU); then, for the `tiny` rows, the direction accuracy of each (object, view) pair that is not
+perfect, and how many of its cases have each true direction (where one pair sits on a sector boundary, its
+truth is split and its errors concentrate).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import json
 import random
 import statistics
 import time
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +54,7 @@ def env_cases(n_scenes: int, seed: int) -> list[dict]:
             for view, image in obs["pixels"].items():
                 truth = env.object_boxes(view)
                 cases.append({"images": {view: image}, "instruction": wording, "state": obs["environment_state"],
+                              "name": task.object_name,
                               "box": truth[task.object_name], "robot_box": truth[ROBOT_NAME]})  # fmt: skip
     finally:
         env.close()
@@ -62,6 +66,7 @@ def randomised_cases(heldout: Path) -> list[dict]:
     for sample in load_tuning_samples(heldout, ("rewrite",)):
         grounded, obj = sample.grounded, sample.grounded.objects[0]
         cases.append({"images": {"view": sample.image}, "instruction": grounded.instruction, "state": None,
+                      "name": obj.name,
                       "box": np.array(obj.box), "robot_box": np.array(grounded.robot_box),
                       "direction": obj.direction})  # fmt: skip
     return cases
@@ -73,6 +78,7 @@ def score(backend_config: MLLMConfig, cases: list[dict], latency_frames: int) ->
 
     backend = make_backend(backend_config)
     ious, directions, parsed, kept, latencies = [], [], 0, 0, []
+    by_pair: dict[str, list[tuple[str, bool]]] = defaultdict(list)  # "object / view" -> (truth, right)
     for i, case in enumerate(cases):
         start = time.perf_counter()
         answer, error = ask_backend(backend, case["images"], case["instruction"], case["state"])
@@ -87,6 +93,7 @@ def score(backend_config: MLLMConfig, cases: list[dict], latency_frames: int) ->
         ious.append(box_iou(np.array(obj.box), case["box"]))
         truth = case.get("direction") or relative_direction(tuple(case["box"]), tuple(case["robot_box"]))
         directions.append(obj.direction == truth)
+        by_pair[f"{case['name']} / {next(iter(case['images']))}"].append((truth, obj.direction == truth))
     backend.offload()
     return {
         "cases": len(cases),
@@ -95,6 +102,10 @@ def score(backend_config: MLLMConfig, cases: list[dict], latency_frames: int) ->
         "parse_rate": parsed / len(cases),
         "words_kept": kept / len(cases),
         "latency_ms_median": 1000 * statistics.median(latencies),
+        "direction_by_pair": {
+            pair: {"accuracy": sum(ok for _, ok in v) / len(v), "truths": dict(Counter(t for t, _ in v))}
+            for pair, v in sorted(by_pair.items())
+        },
     }
 
 
@@ -102,7 +113,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", required=True, help="tiny-MLLM checkpoint folder (or Hub id)")
     parser.add_argument("--heldout", type=Path, default=None, help="a randomised held-out tuning set")
-    parser.add_argument("--scenes", type=int, default=50, help="held-out env scenes (x2 views)")
+    parser.add_argument("--scenes", type=int, default=250, help="held-out env scenes (x2 views)")
     parser.add_argument("--seed", type=int, default=99)
     parser.add_argument("--latency-frames", type=int, default=20)
     parser.add_argument("--json", type=Path, default=None)
@@ -124,6 +135,13 @@ def main() -> None:
               f"{100 * r['direction_accuracy']:.1f} % | {100 * r['parse_rate']:.1f} % | "
               f"{100 * r['words_kept']:.1f} % | {r['latency_ms_median']:.1f} ms |")  # fmt: skip
     print(f"targets: mean IoU >= {TARGETS['mean_iou']}, direction >= 95 %, parses >= 99 %")
+    for r in rows:
+        for pair, found in r["direction_by_pair"].items():
+            if r["backend"] == "tiny" and found["accuracy"] < 1:
+                print(
+                    f"{r['condition']}: {pair}: direction {100 * found['accuracy']:.1f} %, true directions "
+                    f"{found['truths']}"
+                )
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1))
 

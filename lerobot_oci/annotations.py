@@ -3,8 +3,9 @@
 `annotate_dataset` runs a backend once on the first frame of every episode and keeps, under
 `meta/oci_annotations/<backend>/`:
 
-- `info.json`: the backend, its fingerprint (the config fields that decide its answers), the episode count
-  and the embedding width; written last, so its presence means the set is complete;
+- `info.json`: the backend, its fingerprint (the config fields that decide its answers), a digest of its
+  weights where the config does not pin them (`tiny`), the episode count and the embedding width; written
+  last, so its presence means the set is complete;
 - `annotations.jsonl`: one record per episode (`episode_index`, the grounded instruction, `fallback`);
 - `embeddings.safetensors`: each episode's pooled final-layer embedding (backends that have one).
 
@@ -33,7 +34,7 @@ from safetensors.numpy import load_file, save_file
 from tqdm import tqdm
 
 from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError
-from lerobot_oci.mllm import MLLMBackend, MLLMConfig, make_backend
+from lerobot_oci.mllm import MLLMBackend, MLLMConfig, make_backend, weights_identity
 
 logger = logging.getLogger(__name__)
 
@@ -92,6 +93,13 @@ class AnnotationStore:
             raise AnnotationMismatchError(
                 f"the annotations in {folder} were made with {info['fingerprint']}, but the policy's MLLM is "
                 f"{config.fingerprint()}; redo them with: {redo_command(root, config)}"
+            )
+        made_by, loads = info.get("weights"), weights_identity(config)
+        if made_by != loads:
+            raise AnnotationMismatchError(
+                f"the annotations in {folder} were made by '{config.backend}' weights {made_by or '(unrecorded)'}, "
+                f"but {config.model or 'its default checkpoint'} now holds weights {loads}; redo them with: "
+                f"{redo_command(root, config)}"
             )
         records = {r["episode_index"]: r for r in _read_jsonl(folder / RECORDS_FILE)}
         embeddings_path = folder / EMBEDDINGS_FILE
@@ -284,6 +292,7 @@ def _merge(folder: Path, config: MLLMConfig, n_episodes: int) -> None:
     info = {
         "backend": config.backend,
         "fingerprint": config.fingerprint(),
+        "weights": weights_identity(config),
         "episodes": n_episodes,
         "embedding_dim": widths.pop() if len(widths) == 1 else None,
         "fallbacks": sum(r["fallback"] for r in records.values()),

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from safetensors.torch import load_file, save_file
 
 from lerobot_oci.annotations import (
     ANNOTATIONS_DIR,
@@ -23,8 +24,9 @@ from lerobot_oci.annotations import (
 from lerobot_oci.cli import main as cli_main
 from lerobot_oci.data.record_kitchen import RECORDING_FILE
 from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.mllm import MLLMConfig
+from lerobot_oci.mllm import MLLMConfig, weights_identity
 from lerobot_oci.mllm.sim import SimulatorBackend
+from lerobot_oci.mllm.tiny.backend import EMBEDDED_CHECKPOINT, resolve_checkpoint
 
 BIN = Path(sys.executable).parent
 SIM = MLLMConfig(backend="sim", camera="right")
@@ -95,6 +97,21 @@ def test_annotations_of_another_config_are_refused_with_the_command_to_redo_them
     with pytest.raises(ValueError, match="dataset changed"):
         store.get(0, "open the oven")
     assert annotate_dataset(demos, left, overwrite=True).annotated == 4
+
+
+def test_annotations_of_other_tiny_weights_at_the_same_path_are_refused(demos, tmp_path):
+    """A retrained checkpoint (or a newer shipped one) keeps `--mllm.model`, so the config alone cannot tell."""
+    checkpoint = tmp_path / "tiny"
+    shutil.copytree(resolve_checkpoint(EMBEDDED_CHECKPOINT), checkpoint)
+    config = MLLMConfig(backend="tiny", model=str(checkpoint), camera="right")
+    annotate_dataset(demos, config)
+    assert json.loads((annotations_dir(demos, config) / "info.json").read_text())["weights"] == weights_identity(config)
+    weights = checkpoint / "model.safetensors"
+    save_file({k: v + 1e-3 if v.is_floating_point() else v for k, v in load_file(weights).items()}, weights)
+    with pytest.raises(AnnotationMismatchError, match=r"weights .*redo them with: lerobot-oci annotate"):
+        AnnotationStore.load(demos, config)
+    assert annotate_dataset(demos, config, overwrite=True).annotated == 4
+    assert AnnotationStore.load(demos, config).records.keys() == {0, 1, 2, 3}
 
 
 @pytest.mark.slow

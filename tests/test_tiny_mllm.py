@@ -23,6 +23,7 @@ from lerobot_oci.mllm.tiny import (
     train_tiny_vlm,
 )
 from lerobot_oci.mllm.tiny import training as tiny_training
+from lerobot_oci.mllm.tiny.command import train_mllm
 
 SMALL_MODEL = TinyVLMConfig(
     bins=32, image_size=64, cnn_channels=[8, 16, 16, 32], d_model=32, heads=2, encoder_layers=1, decoder_layers=1,
@@ -104,15 +105,22 @@ def test_malformed_answers_raise(samples):
 def test_grammar_only_allows_legal_next_tokens(samples):
     vocab = TinyVocabulary.build(samples, bins=32)
     grammar = AnswerGrammar(len(vocab), vocab.bins, vocab.name_ids)
+    for kind in ("rewrite", "referring"):  # the true answer is legal at every step
+        answer = vocab.encode_target(next(s for s in samples if s.kind == kind))
+        for at, token in enumerate(answer):
+            rule, lowest = grammar.next_rule(answer[:at], kind)
+            assert grammar.masks[rule][token] and (not vocab.is_loc(token) or token - vocab.first_loc >= lowest)
     rewrite = vocab.encode_target(next(s for s in samples if s.kind == "rewrite"))
-    for at, token in enumerate(rewrite):  # the true answer is legal at every step
-        rule, lowest = grammar.next_rule(rewrite[:at])
-        assert grammar.masks[rule][token] and (not vocab.is_loc(token) or token - vocab.first_loc >= lowest)
     box_at = rewrite.index(vocab.box)
-    assert grammar.next_rule(rewrite[: box_at + 1]) == ("loc", 0)
-    assert grammar.next_rule(rewrite[: box_at + 3]) == ("loc", rewrite[box_at + 1] - vocab.first_loc)
-    assert grammar.next_rule(rewrite[: box_at + 5])[0] == "direction"
-    assert grammar.next_rule(rewrite) == ("pad", 0)
+    assert grammar.next_rule(rewrite[: box_at + 1], "rewrite") == ("loc", 0)
+    assert grammar.next_rule(rewrite[: box_at + 3], "rewrite") == ("loc", rewrite[box_at + 1] - vocab.first_loc)
+    assert grammar.next_rule(rewrite[: box_at + 5], "rewrite")[0] == "direction"
+    assert grammar.next_rule(rewrite, "rewrite") == ("pad", 0)
+    opening = grammar.masks[grammar.next_rule([], "rewrite")[0]]  # a rewrite cannot open with a bare box
+    assert not any(opening[vocab.first_loc : vocab.first_loc + vocab.bins]) and opening[vocab.robot]
+    assert grammar.next_rule([], "referring") == ("loc", 0)
+    with pytest.raises(ValueError, match="unknown answer kind"):
+        grammar.next_rule([], "caption")
 
 
 def test_augmentation_moves_boxes_with_the_image_and_recomputes_directions():
@@ -135,16 +143,19 @@ def test_training_lowers_the_loss_and_the_saved_model_answers_the_same(trained, 
     assert report["steps"] == SMALL_TRAINING.steps
     assert history[-1]["loss"] < 0.8 * history[0]["loss"]
     model, vocab = load_tiny_vlm(out)
-    images, prompts = [s.image for s in samples[:12]], [s.prompt for s in samples[:12]]
-    first, states = predict(model, vocab, images, prompts)
-    again, _ = predict(model, vocab, images, prompts)
+    chosen = [*samples[:6], *[s for s in samples if s.kind == "rewrite"][:6]]
+    images, prompts, kinds = [s.image for s in chosen], [s.prompt for s in chosen], [s.kind for s in chosen]
+    assert set(kinds) == {"referring", "rewrite"}
+    first, states = predict(model, vocab, images, prompts, kinds)
+    again, _ = predict(model, vocab, images, prompts, kinds)
     assert torch.equal(first, again)
     assert states.shape[0] == 12 and states.shape[2] == SMALL_MODEL.d_model
     reloaded, _ = load_tiny_vlm(out)
-    assert torch.equal(predict(reloaded, vocab, images, prompts)[0], first)
-    for answer in first.tolist():  # whatever it answers, the grammar keeps it readable once it ends
+    assert torch.equal(predict(reloaded, vocab, images, prompts, kinds)[0], first)
+    for answer, kind in zip(first.tolist(), kinds, strict=True):  # the grammar keeps each answer its kind's form
+        assert vocab.is_loc(answer[0]) == (kind == "referring")
         if vocab.eos in answer:
-            vocab.decode_answer(answer, "referring" if vocab.is_loc(answer[0]) else "rewrite")
+            vocab.decode_answer(answer, kind)
     scores = evaluate_samples(model, vocab, samples)
     for key in ("rewrite_parse_rate", "rewrite_box_iou", "rewrite_robot_iou", "referring_iou"):
         assert 0.0 <= scores[key] <= 1.0
@@ -206,3 +217,12 @@ def test_broken_checkpoints_give_clear_errors(trained, tmp_path):
     (bad_json / "config.json").write_text("{")
     with pytest.raises(ValueError, match="config"):
         load_tiny_vlm(bad_json)
+
+
+def test_train_mllm_refuses_a_data_folder_made_with_other_settings(tmp_path):
+    train = tmp_path / "data" / "train"
+    train.mkdir(parents=True)
+    made = {"scenes": 1200, "paraphrases": 4, "seed": 1, "held_out_wordings": False, "randomisation": None}
+    (train / "info.json").write_text(json.dumps(made))  # fixed scenes, where train-mllm wants randomised ones
+    with pytest.raises(ValueError, match="other settings"):
+        train_mllm(tmp_path, scenes=1200, heldout_scenes=500, paraphrases=4, steps=None, seed=1)

@@ -64,6 +64,24 @@ BACKENDS: dict[str, Callable[[MLLMConfig], MLLMBackend]] = {
 }
 
 
+def _tiny_weights(config: MLLMConfig) -> str:
+    from lerobot_oci.mllm.tiny.backend import weights_digest
+
+    return weights_digest(config.model)
+
+
+WEIGHTS_IDENTITIES: dict[str, Callable[[MLLMConfig], str]] = {"tiny": _tiny_weights}
+"""Backends whose config does not pin their weights: a `tiny` folder, or the shipped checkpoint, changes with a
+retrain or a package update while `--mllm.model` stays the same."""
+
+
+def weights_identity(config: MLLMConfig) -> str | None:
+    """A digest of the weights `config` loads where the config alone does not pin them, else None; annotations
+    made by other weights are not reused."""
+    identity = WEIGHTS_IDENTITIES.get(config.backend)
+    return identity(config) if identity else None
+
+
 def make_backend(config: MLLMConfig) -> MLLMBackend:
     """Build the backend `config.backend` names, or say which names exist."""
     try:
@@ -73,4 +91,4 @@ def make_backend(config: MLLMConfig) -> MLLMBackend:
     return factory(config)
 
 
-__all__ = ["BACKENDS", "MLLMBackend", "MLLMConfig", "make_backend"]
+__all__ = ["BACKENDS", "MLLMBackend", "MLLMConfig", "make_backend", "weights_identity"]

@@ -9,6 +9,7 @@ image and prompt.
 from __future__ import annotations
 
 import gc
+import hashlib
 from importlib.resources import files
 from pathlib import Path
 
@@ -35,6 +36,17 @@ def resolve_checkpoint(reference: str) -> Path:
     from huggingface_hub import snapshot_download
 
     return Path(snapshot_download(reference))
+
+
+def weights_digest(reference: str | None) -> str:
+    """The first 16 hex digits of the sha256 of the checkpoint's weights: what tells a retrained checkpoint, or a
+    newer shipped one, from the weights an annotation was made with."""
+    from lerobot_oci.mllm.tiny.training import WEIGHTS_FILE
+
+    weights = resolve_checkpoint(reference or EMBEDDED_CHECKPOINT) / WEIGHTS_FILE
+    if not weights.is_file():
+        raise FileNotFoundError(f"{weights} is missing: not a saved tiny VLM")
+    return hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
 
 
 class TinyBackend(MLLMBackend):
@@ -78,7 +90,7 @@ class TinyBackend(MLLMBackend):
         size = self.model.config.image_size
         if image.shape[:2] != (size, size):
             image = np.asarray(Image.fromarray(image).convert("RGB").resize((size, size), Image.BILINEAR))
-        ids, states = predict(self.model, self.vocabulary, [image], [rewrite_prompt(instruction)])
+        ids, states = predict(self.model, self.vocabulary, [image], [rewrite_prompt(instruction)], ["rewrite"])
         objects, robot_box = self.vocabulary.decode_answer(ids[0].tolist(), "rewrite")
         grounded = [GroundedObject(name, box, direction) for name, box, direction in objects]
         embedding = pool_tokens(states[0], self.config.embedding_tokens)

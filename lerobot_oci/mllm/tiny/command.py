@@ -55,15 +55,21 @@ def train_mllm(out: Path, scenes: int, heldout_scenes: int, paraphrases: int, st
 
     data = out / "data"
     splits = {
-        "train": {"scenes": scenes, "paraphrases": paraphrases, "seed": seed},
+        "train": {"scenes": scenes, "paraphrases": paraphrases, "seed": seed, "held_out_wordings": False,
+                  "randomisation": SceneRandomisation()},
         "heldout": {"scenes": heldout_scenes, "paraphrases": 2, "seed": seed + HELDOUT_SEED_OFFSET,
-                    "held_out_wordings": True},
+                    "held_out_wordings": True, "randomisation": SceneRandomisation()},
     }  # fmt: skip
     for split, kwargs in splits.items():
         folder = data / split
-        if not (folder / INFO_FILE).exists():  # info.json is written last: a half-written set is redone
+        if (folder / INFO_FILE).exists():
+            made = json.loads((folder / INFO_FILE).read_text())
+            wanted = {**kwargs, "randomisation": asdict(kwargs["randomisation"])}
+            if {k: made.get(k) for k in wanted} != wanted:
+                raise ValueError(f"{folder} was made with other settings than {wanted}; use a new --out")
+        else:  # info.json is written last: a half-written set is redone
             shutil.rmtree(folder, ignore_errors=True)
-            print(make_tuning_data(folder, randomisation=SceneRandomisation(), **kwargs).summary())
+            print(make_tuning_data(folder, **kwargs).summary())
     train_config = TinyTrainConfig() if steps is None else TinyTrainConfig(steps=steps)
     training = train_tiny_vlm(data / "train", out / "model", train_config=train_config)
     model, vocabulary = load_tiny_vlm(out / "model")
@@ -95,7 +101,9 @@ def train_mllm(out: Path, scenes: int, heldout_scenes: int, paraphrases: int, st
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for the data, checkpoints and the model")
     parser.add_argument("--scenes", type=int, default=1200, help="randomised training scenes (x2 views)")
-    parser.add_argument("--heldout-scenes", type=int, default=100)
+    parser.add_argument(
+        "--heldout-scenes", type=int, default=500, help="unseen scenes (x2 views) the card's scores come from"
+    )
     parser.add_argument("--paraphrases", type=int, default=4, help="extra wordings per rewrite instruction")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the default config's)")
     parser.add_argument("--seed", type=int, default=1)

@@ -292,11 +292,17 @@ class TinyVLM(nn.Module):
 
     @torch.no_grad()
     def generate(
-        self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor, max_len: int
+        self,
+        images: torch.Tensor,
+        prompt_ids: torch.Tensor,
+        prompt_mask: torch.Tensor,
+        kinds: Sequence[str],
+        max_len: int,
     ) -> tuple[torch.LongTensor, torch.Tensor]:
-        """Greedy answers under the grammar (B, T) padded with <pad> after <eos>, and the encoder's final-layer
-        states (B, N, D). Runs in eval mode (no dropout, BatchNorm's running statistics) whatever the module's
-        mode, so answers are deterministic; `max_len` is capped at the answer length the model was built for."""
+        """Greedy answers (B, T), padded with <pad> after <eos>, under the grammar of each prompt's answer kind
+        ("referring" or "rewrite"), and the encoder's final-layer states (B, N, D). Runs in eval mode (no
+        dropout, BatchNorm's running statistics) whatever the module's mode, so answers are deterministic;
+        `max_len` is capped at the answer length the model was built for."""
         was_training = self.training
         self.eval()
         try:
@@ -308,8 +314,8 @@ class TinyVLM(nn.Module):
             for _ in range(min(max_len, self.config.max_target_len)):
                 logits = self.decode(out, memories, encoded.attend)[:, -1]
                 allowed = []
-                for prefix in out[:, 1:].tolist():
-                    rule, lowest = self.grammar.next_rule(prefix)
+                for prefix, kind in zip(out[:, 1:].tolist(), kinds, strict=True):
+                    rule, lowest = self.grammar.next_rule(prefix, kind)
                     allowed.append(masks[rule] & ~((loc_rows >= 0) & (loc_rows < lowest)))
                 token = logits.masked_fill(~torch.stack(allowed), float("-inf")).argmax(-1)
                 out = torch.cat([out, token[:, None]], dim=1)

@@ -491,11 +491,16 @@ def load_tiny_vlm(path: str | Path) -> tuple[TinyVLM, TinyVocabulary]:
 
 
 def predict(
-    model: TinyVLM, vocab: TinyVocabulary, images: Sequence[np.ndarray], prompts: Sequence[str]
+    model: TinyVLM,
+    vocab: TinyVocabulary,
+    images: Sequence[np.ndarray],
+    prompts: Sequence[str],
+    kinds: Sequence[str],
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Greedy answer ids and encoder states for HWC uint8 images and their prompts (one batch)."""
+    """Greedy answer ids and encoder states for HWC uint8 images, their prompts and the prompts' answer kinds
+    ("referring" or "rewrite"), in one batch."""
     ids, mask = prompt_batch([vocab.encode_prompt(p) for p in prompts], model.config.max_prompt_len)
-    return model.generate(image_batch(images), ids, mask, model.config.max_target_len)
+    return model.generate(image_batch(images), ids, mask, kinds, model.config.max_target_len)
 
 
 @torch.no_grad()
@@ -510,7 +515,7 @@ def evaluate_samples(
         chosen = [s for s in samples if s.kind == kind]
         for start in range(0, len(chosen), batch_size):
             batch = chosen[start : start + batch_size]
-            answers, _ = predict(model, vocab, [s.image for s in batch], [s.prompt for s in batch])
+            answers, _ = predict(model, vocab, [s.image for s in batch], [s.prompt for s in batch], [kind] * len(batch))
             for sample, answer in zip(batch, answers.tolist(), strict=True):
                 try:
                     objects, robot = vocab.decode_answer(answer, kind)

@@ -22,6 +22,8 @@ from lerobot_oci.mllm.tuning import TuningSample
 
 PAD, BOS, EOS, UNK, BOX, ROBOT = "<pad>", "<bos>", "<eos>", "<unk>", "<box>", "<robot>"
 SPECIALS = (PAD, BOS, EOS, UNK, BOX, ROBOT)
+ANSWER_KINDS = ("referring", "rewrite")
+"""A referring answer is one box; a rewrite answer names the referred objects, then gives the robot's box."""
 _WORD = re.compile(r"[a-z]+|[0-9]|[^\sa-z0-9]")
 
 DecodedObject = tuple[str, Box, str]
@@ -169,9 +171,10 @@ class AnswerGrammar:
     legal tokens, so an answer is its own, but it can no longer write a word where a coordinate belongs, an
     inverted box or a name spelled with words no object name uses.
 
-    The first token decides the kind: a location token starts a referring answer (a box), a name word or
-    <robot> a rewrite. Only the layout the vocabulary fixes is needed (specials, directions, then `bins`
-    location tokens), plus the ids of the name words, so the model can carry it in its config."""
+    The prompt's kind decides the answer's form: a referring prompt is answered with a box, a rewrite prompt
+    with named objects (or none) and the robot's box, so a rewrite can never come back as a bare box. Only the
+    layout the vocabulary fixes is needed (specials, directions, then `bins` location tokens), plus the ids of
+    the name words, so the model can carry it in its config."""
 
     def __init__(self, vocab_size: int, bins: int, name_ids: Sequence[int], max_name_words: int = 4):
         first_loc = len(SPECIALS) + len(DIRECTIONS)
@@ -187,7 +190,7 @@ class AnswerGrammar:
         locs = range(first_loc, first_loc + bins)
         names = sorted(self.name_ids)
         self.masks = {
-            "start": mask([*names, *locs, self.robot]),
+            "start": mask([*names, self.robot]),
             "name": mask([*names, self.box]),
             "name_full": mask([self.box]),
             "loc": mask(locs),
@@ -197,13 +200,14 @@ class AnswerGrammar:
             "pad": mask([self.pad]),
         }
 
-    def next_rule(self, prefix: Sequence[int]) -> tuple[str, int]:
-        """The rule for the token after `prefix` (no <bos>), and the lowest location bin allowed (0 if any)."""
-        if not prefix:
-            return "start", 0
+    def next_rule(self, prefix: Sequence[int], kind: str) -> tuple[str, int]:
+        """The rule for the token after `prefix` (no <bos>) of a `kind` answer ("referring" or "rewrite"), and
+        the lowest location bin allowed (0 if any)."""
+        if kind not in ANSWER_KINDS:
+            raise ValueError(f"unknown answer kind {kind!r}; expected one of {', '.join(ANSWER_KINDS)}")
         if self.eos in prefix:
             return "pad", 0
-        referring = self.first_loc <= prefix[0] < self.first_loc + self.bins
+        referring = kind == "referring"
         state, locs, after_box = ("box" if referring else "start"), [], ("eos" if referring else "direction")
         for token in prefix:
             if state == "box":
