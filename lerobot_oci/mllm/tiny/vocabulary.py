@@ -18,12 +18,10 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from lerobot_oci.instruction import DIRECTIONS, AugmentedInstruction, Box, InstructionFormatError, validate_box
-from lerobot_oci.mllm.tuning import TuningSample
+from lerobot_oci.mllm.tuning import SAMPLE_KINDS, TuningSample
 
 PAD, BOS, EOS, UNK, BOX, ROBOT = "<pad>", "<bos>", "<eos>", "<unk>", "<box>", "<robot>"
 SPECIALS = (PAD, BOS, EOS, UNK, BOX, ROBOT)
-ANSWER_KINDS = ("referring", "rewrite")
-"""A referring answer is one box; a rewrite answer names the referred objects, then gives the robot's box."""
 _WORD = re.compile(r"[a-z]+|[0-9]|[^\sa-z0-9]")
 
 DecodedObject = tuple[str, Box, str]
@@ -203,8 +201,8 @@ class AnswerGrammar:
     def next_rule(self, prefix: Sequence[int], kind: str) -> tuple[str, int]:
         """The rule for the token after `prefix` (no <bos>) of a `kind` answer ("referring" or "rewrite"), and
         the lowest location bin allowed (0 if any)."""
-        if kind not in ANSWER_KINDS:
-            raise ValueError(f"unknown answer kind {kind!r}; expected one of {', '.join(ANSWER_KINDS)}")
+        if kind not in SAMPLE_KINDS:
+            raise ValueError(f"unknown answer kind {kind!r}; expected one of {', '.join(SAMPLE_KINDS)}")
         if self.eos in prefix:
             return "pad", 0
         referring = kind == "referring"
