@@ -161,6 +161,17 @@ def test_training_lowers_the_loss_and_the_saved_model_answers_the_same(trained, 
         assert 0.0 <= scores[key] <= 1.0
 
 
+def test_the_saved_model_is_the_average_of_the_weights_not_the_last_step(trained):
+    out, _ = trained
+    last = torch.load(sorted((out / "checkpoints").glob("step_*.pt"))[-1], weights_only=False)
+    saved, live, average = load_file(out / "model.safetensors"), last["model"], last["average"]
+    assert last["step"] == SMALL_TRAINING.steps and average["updates"] == SMALL_TRAINING.steps
+    differ = [k for k, v in saved.items() if v.is_floating_point() and not torch.equal(v, live[k])]
+    assert len(differ) > len(saved) // 2, "the last step's weights were saved"
+    for name, tensor in saved.items():
+        torch.testing.assert_close(tensor, average["state"][name], msg=name)
+
+
 def test_resume_finishes_like_an_uninterrupted_run(trained, tuning_dir, tmp_path, monkeypatch):
     uninterrupted, _ = trained
     save = tiny_training._save_checkpoint

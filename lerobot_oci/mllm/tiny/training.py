@@ -53,7 +53,7 @@ CHECKPOINTS_DIR = "checkpoints"
 
 @dataclass
 class TinyTrainConfig:
-    steps: int = 3000
+    steps: int = 4000
     images_per_batch: int = 16
     prompts_per_image: int = 4
     lr: float = 1e-3
@@ -73,6 +73,9 @@ class TinyTrainConfig:
     colour: float = 0.1
     soft_sigma: float = 0.75
     """Width, in bins, of the Gaussian soft target around each box coordinate."""
+    weight_average: float = 0.998
+    """Decay of the exponential moving average of the weights that becomes the saved model (0: the last
+    step's weights): step-to-step noise in the weights is noise in the boxes' last pixel."""
     bf16: bool | None = None
     """bfloat16 autocast for the forward pass; None: where the CPU has AMX."""
     checkpoint_every: int = 250
@@ -312,6 +315,31 @@ def _precision(bf16: bool) -> Iterator[None]:
         yield
 
 
+class _WeightAverage:
+    """An exponential moving average of a model's state (weights and BatchNorm statistics), its decay ramped up
+    over the first steps so that the starting weights do not linger in it."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay, self.updates = decay, 0
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    def update(self, model: torch.nn.Module) -> None:
+        self.updates += 1
+        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        with torch.no_grad():
+            for key, value in model.state_dict().items():
+                if value.is_floating_point():
+                    self.state[key].lerp_(value, 1 - decay)
+                else:
+                    self.state[key].copy_(value)
+
+    def to_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "state": self.state}
+
+    def load(self, record: dict) -> None:
+        self.decay, self.updates, self.state = record["decay"], record["updates"], record["state"]
+
+
 def _latest_checkpoint(folder: Path) -> Path | None:
     found = sorted(folder.glob("step_*.pt"))
     return found[-1] if found else None
@@ -361,6 +389,7 @@ def train_tiny_vlm(
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(train_config))
     settings = {"model_config": model_config.to_dict(), "train_config": asdict(train_config), "tokens": vocab.tokens}
     step, history, elapsed, resumed_from = 0, [], 0.0, []
+    average = _WeightAverage(model, train_config.weight_average) if train_config.weight_average > 0 else None
     latest = _latest_checkpoint(out_dir / CHECKPOINTS_DIR)
     if latest is not None:
         state = torch.load(latest, weights_only=False)
@@ -371,6 +400,8 @@ def train_tiny_vlm(
         scheduler.load_state_dict(state["scheduler"])
         generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
+        if average is not None:
+            average.load(state["average"])
         step, history, elapsed = state["step"], state["history"], state["elapsed"]
         resumed_from = [*state["resumed_from"], step]
 
@@ -393,6 +424,8 @@ def train_tiny_vlm(
         torch.nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
         optimizer.step()
         scheduler.step()
+        if average is not None:
+            average.update(model)
         step += 1
         window["loss"].append(loss.item())
         for kind in ("referring", "rewrite"):
@@ -416,6 +449,7 @@ def train_tiny_vlm(
                 "elapsed": elapsed + time.monotonic() - started,
                 "resumed_from": resumed_from,
                 "settings": settings,
+                "average": average.to_dict() if average is not None else None,
             }
             _save_checkpoint(out_dir / CHECKPOINTS_DIR, state)
     bar.close()
@@ -431,6 +465,8 @@ def train_tiny_vlm(
         "parameters": sum(p.numel() for p in model.parameters()),
         "resumed_from": resumed_from,
     }
+    if average is not None:
+        model.load_state_dict(average.state)
     save_tiny_vlm(model, vocab, out_dir)
     record = {**report, "train_dir": str(train_dir), **settings, "history": history}
     del record["tokens"]
