@@ -334,10 +334,12 @@ class _WeightAverage:
                     self.state[key].copy_(value)
 
     def to_dict(self) -> dict:
-        return {"decay": self.decay, "updates": self.updates, "state": self.state}
+        """What a checkpoint keeps; the decay is not among it, since `train_config` pins it and resuming checks
+        that."""
+        return {"updates": self.updates, "state": self.state}
 
     def load(self, record: dict) -> None:
-        self.decay, self.updates, self.state = record["decay"], record["updates"], record["state"]
+        self.updates, self.state = record["updates"], record["state"]
 
 
 def _latest_checkpoint(folder: Path) -> Path | None:
