@@ -163,8 +163,11 @@ def chart(budget: Budget, rows: dict, path: Path) -> None:
         ax.set_xticks(x, [t.replace("_", " ") for t in budget.tasks])
         ax.set_ylabel("success %")
         ax.set_ylim(0, 105)
-    axes[0, 0].legend(fontsize=7, ncol=3, loc="upper right")
-    fig.tight_layout()
+    # Below the panels, not inside one, so the legend never hides a bar.
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    ncol = max(1, min(len(labels), 3))
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, (0.15 + 0.2 * math.ceil(len(labels) / ncol)) / fig.get_figheight(), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
