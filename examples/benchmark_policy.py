@@ -1,10 +1,17 @@
-"""Print OCI's cost on this machine: select_action latency, training throughput, parameter counts.
+"""Print OCI's cost on this machine at the Kitchen benchmark's settings: the training step, `select_action`,
+and the Kitchen env's render and physics step beside it.
 
-    .venv/bin/python examples/benchmark_policy.py [--image-size 128] [--steps 200] [--feature-reuse]
+    .venv/bin/python examples/benchmark_policy.py [--amp] [--no-feature-reuse] [--views 1] [--batch 64]
 
-Uses the embedded defaults (ImageNet EfficientNet-Lite0 + all-MiniLM-L6-v2), two camera views, 9-d state
-and action, batch 1 for latency. The MLLM is not part of these figures (backend `none`); with
-`--feature-reuse` a random embedding stands in for the MLLM's cached one, which is what the policy sees.
+Defaults are a benchmark cell's: one 128 px view, 9-d state and action, batch 64, feature reuse on the `tiny`
+MLLM's embedding (8 tokens of width 192; random values stand in for it, which is all the policy sees), the
+five tasks' augmented instructions, the frozen trunk's features cached (warm, as after the first epoch) and
+the config's optimizer preset. `--amp` runs the step under bf16 autocast, as `lerobot-train
+--policy.use_amp=true` does on a CPU. The MLLM itself is not part of these figures.
+
+To compare with an older commit in one run, point PYTHONPATH at a worktree of it:
+    git worktree add /tmp/before f949f70
+    PYTHONPATH=/tmp/before .venv/bin/python examples/benchmark_policy.py; .venv/bin/python examples/benchmark_policy.py
 """
 
 from __future__ import annotations
@@ -13,91 +20,160 @@ import argparse
 import statistics
 import time
 
+import numpy as np
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from tqdm import trange
 
-from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
-from lerobot_oci.modeling_oci import OBS_MLLM_EMBEDDING
+import lerobot_oci
+from lerobot_oci import AugmentedInstruction, OCIConfig, OCIPolicy, make_oci_pre_post_processors
+from lerobot_oci.envs.kitchen.tasks import TASKS
 
-CAMERAS = ("observation.images.left", "observation.images.right")
+VIEWS = ("left", "right")
+MLLM_WIDTH, MLLM_TOKENS = 192, 8
+# Boxes like the tiny MLLM's answers on the left view: each task's object and the robotic arm.
+OBJECT_BOXES = {
+    "slide_cabinet": (0.412, 0.113, 0.598, 0.377),
+    "hinge_cabinet": (0.102, 0.094, 0.387, 0.402),
+    "light_switch": (0.305, 0.389, 0.367, 0.445),
+    "bottom_burner": (0.523, 0.531, 0.586, 0.578),
+    "microwave": (0.0, 0.398, 0.242, 0.684),
+}
+ROBOT_BOX = (0.445, 0.406, 0.734, 0.996)
 
 
-def _config(image_size: int, feature_reuse: bool) -> OCIConfig:
-    inputs = {key: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)) for key in CAMERAS}
+def _instructions() -> list[str]:
+    return [
+        AugmentedInstruction.from_boxes(task.instruction, {task.object_name: OBJECT_BOXES[name]}, ROBOT_BOX).to_text()
+        for name, task in TASKS.items()
+    ]
+
+
+def _config(args: argparse.Namespace) -> OCIConfig:
+    cameras = [f"observation.images.{view}" for view in VIEWS[: args.views]]
+    inputs = {key: PolicyFeature(FeatureType.VISUAL, (3, args.image_size, args.image_size)) for key in cameras}
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
     return OCIConfig(
         input_features=inputs,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (9,))},
         device="cpu",
-        use_feature_reuse=feature_reuse,
+        use_feature_reuse=args.feature_reuse,
+        mllm_embedding_dim=MLLM_WIDTH,
+        cache_image_features=True,
     )
 
 
-def _raw_batch(n: int, image_size: int) -> dict:
-    batch = {key: torch.rand(n, 3, image_size, image_size) for key in CAMERAS}
-    batch["observation.state"] = torch.randn(n, 9)
-    batch["action"] = torch.randn(n, 9)
-    batch["task"] = ["open the microwave"] * n
+def _batch(config: OCIConfig, preprocessor, n: int, image_size: int, seed: int) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    tasks = _instructions()
+    raw = {key: torch.rand(n, 3, image_size, image_size, generator=g) for key in config.image_features}
+    raw["observation.state"] = torch.randn(n, 9, generator=g)
+    raw["action"] = torch.randn(n, 9, generator=g)
+    raw["task"] = [tasks[i % len(tasks)] for i in range(n)]
+    batch = preprocessor(raw)
+    if config.use_feature_reuse:
+        batch["observation.mllm_embedding"] = torch.randn(n, MLLM_TOKENS, MLLM_WIDTH, generator=g)
     return batch
+
+
+def _median_ms(values: list[float]) -> float:
+    return 1000 * statistics.median(values)
+
+
+def training_step(policy: OCIPolicy, batch: dict, steps: int, amp: bool) -> dict[str, float]:
+    """Forward, backward and optimizer step, each timed; the first steps fill the trunk cache and are skipped."""
+    policy.train()
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    forward, backward, update = [], [], []
+    for step in trange(steps + 3, desc="training step"):
+        start = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = policy.forward(batch)
+        forwarded = time.perf_counter()
+        optimizer.zero_grad()
+        loss.backward()
+        backwarded = time.perf_counter()
+        optimizer.step()
+        if step >= 3:
+            forward.append(forwarded - start)
+            backward.append(backwarded - forwarded)
+            update.append(time.perf_counter() - backwarded)
+    totals = [f + b + u for f, b, u in zip(forward, backward, update, strict=True)]
+    return {
+        name: _median_ms(v)
+        for name, v in zip(
+            ("step", "forward", "backward", "optimizer"), (totals, forward, backward, update), strict=True
+        )
+    }
+
+
+def select_action_ms(policy: OCIPolicy, batch: dict, steps: int, amp: bool) -> float:
+    policy.reset()
+    timings = []
+    for _ in range(steps + 3):
+        start = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            policy.select_action(batch)
+        timings.append(time.perf_counter() - start)
+    return _median_ms(timings[3:])
+
+
+def kitchen_env_ms(image_size: int, steps: int) -> dict[str, float] | None:
+    """One view's render and one physics step (40 MuJoCo sub-steps) of the Kitchen env, or None without it."""
+    try:
+        from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+    except ImportError:
+        return None
+    env = FrankaKitchenEnv(task="microwave", camera_views="left", image_size=image_size)
+    env.reset(seed=0)
+    render, physics = [], []
+    for _ in range(steps):
+        start = time.perf_counter()
+        env.render_views()
+        rendered = time.perf_counter()
+        env._robot.step(np.zeros(9))  # physics only: step() would render again
+        render.append(rendered - start)
+        physics.append(time.perf_counter() - rendered)
+    env.close()
+    return {"render_view": _median_ms(render), "physics_step": _median_ms(physics)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--image-size", type=int, default=128)
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--train-batch", type=int, default=32)
-    parser.add_argument("--train-steps", type=int, default=20)
-    parser.add_argument("--feature-reuse", action="store_true")
+    parser.add_argument("--views", type=int, choices=(1, 2), default=1)
+    parser.add_argument("--batch", type=int, default=64, help="training batch")
+    parser.add_argument("--eval-batch", type=int, default=10, help="envs per lerobot-eval batch")
+    parser.add_argument("--steps", type=int, default=20, help="timed training steps")
+    parser.add_argument("--no-feature-reuse", dest="feature_reuse", action="store_false")
+    parser.add_argument("--amp", action="store_true", help="bf16 autocast (lerobot's --policy.use_amp=true)")
     args = parser.parse_args()
     torch.manual_seed(0)
-    config = _config(args.image_size, args.feature_reuse)
+    config = _config(args)
     policy = OCIPolicy(config)
     preprocessor, _ = make_oci_pre_post_processors(config)
-
-    def with_embedding(batch: dict) -> dict:
-        if args.feature_reuse:
-            batch[OBS_MLLM_EMBEDDING] = torch.randn(len(batch["task"]), config.mllm_embedding_dim)
-        return batch
-
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    frozen = sum(p.numel() for p in policy.parameters() if not p.requires_grad)
+    train = training_step(policy, _batch(config, preprocessor, args.batch, args.image_size, 0), args.steps, args.amp)
+    act_one = select_action_ms(policy, _batch(config, preprocessor, 1, args.image_size, 1), 50, args.amp)
+    act_many = select_action_ms(policy, _batch(config, preprocessor, args.eval_batch, args.image_size, 2), 20, args.amp)
+    env = kitchen_env_ms(args.image_size, 30)
 
-    policy.reset()
-    step_batch = with_embedding(preprocessor(_raw_batch(1, args.image_size)))
-    for _ in range(5):
-        policy.select_action(step_batch)
-    latencies = []
-    for _ in trange(args.steps, desc="select_action"):
-        start = time.perf_counter()
-        policy.select_action(step_batch)
-        latencies.append(time.perf_counter() - start)
-
-    policy.train()
-    optimizer = torch.optim.AdamW([p for g in policy.get_optim_params() for p in g["params"]], lr=1e-4)
-    train_batch = with_embedding(preprocessor(_raw_batch(args.train_batch, args.image_size)))
-    elapsed = 0.0
-    for step in trange(args.train_steps + 2, desc="train step"):
-        start = time.perf_counter()
-        loss, _ = policy.forward(train_batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        if step >= 2:
-            elapsed += time.perf_counter() - start
-
-    latencies.sort()
-    print(f"machine: {torch.get_num_threads()} torch threads, device cpu, image {args.image_size}px x 2 views")
-    print(f"feature reuse: {args.feature_reuse}")
+    print(f"code: {lerobot_oci.__file__}")
     print(
-        f"select_action latency (batch 1, excl. MLLM): median {statistics.median(latencies) * 1e3:.1f} ms, "
-        f"p95 {latencies[int(0.95 * len(latencies))] * 1e3:.1f} ms over {args.steps} steps"
+        f"machine: {torch.get_num_threads()} torch threads, cpu; {args.views} view(s) of {args.image_size} px, "
+        f"feature reuse {args.feature_reuse}, bf16 autocast {args.amp}, {trainable / 1e6:.2f} M trainable"
     )
     print(
-        f"training throughput: {args.train_batch * args.train_steps / elapsed:.1f} samples/s "
-        f"(batch {args.train_batch}, forward + backward + AdamW step)"
+        f"training step (batch {args.batch}, warm trunk cache): {train['step']:.1f} ms = forward "
+        f"{train['forward']:.1f} + backward {train['backward']:.1f} + optimizer {train['optimizer']:.1f} "
+        f"({args.batch / train['step'] * 1000:.0f} samples/s)"
     )
-    print(f"parameters: {trainable / 1e6:.2f} M trainable, {frozen / 1e6:.2f} M frozen")
+    print(
+        f"select_action (excl. MLLM): {act_one:.1f} ms at batch 1, {act_many:.1f} ms at batch {args.eval_batch} "
+        f"({act_many / args.eval_batch:.1f} ms per env)"
+    )
+    if env:
+        print(f"kitchen env: render {env['render_view']:.1f} ms per view, physics step {env['physics_step']:.1f} ms")
 
 
 if __name__ == "__main__":

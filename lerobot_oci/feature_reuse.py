@@ -15,6 +15,8 @@ convolution along the token axis. The softmax closes before V (the printed equat
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -34,20 +36,18 @@ class LayerNormMLP(nn.Module):
 
 
 class TokenDownsampler(nn.Module):
-    """MSC(M, r): an MLP over each run of `rate` tokens, so a sequence of N tokens becomes ceil(N / r)."""
+    """MSC(M, r): an MLP over each run of `rate` tokens, so a sequence of N tokens becomes N / r."""
 
     def __init__(self, dim: int, rate: int) -> None:
         super().__init__()
         self.rate = rate
         self.merge = nn.Sequential(nn.Linear(rate * dim, dim), nn.LayerNorm(dim))
 
-    def forward(self, tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, N, D), (B, N) bool -> (B, ceil(N/r), D) and which merged tokens hold any valid one."""
-        b, n, d = tokens.shape
-        pad = (-n) % self.rate
-        tokens = F.pad(tokens * valid.unsqueeze(-1), (0, 0, 0, pad))
-        valid = F.pad(valid, (0, pad), value=False)
-        merged = self.merge(tokens.reshape(b, (n + pad) // self.rate, self.rate * d))
+    def forward(self, masked_tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, N, D) tokens already zeroed where invalid, (B, N) bool, N a multiple of the rate ->
+        (B, N/r, D) and which merged tokens hold any valid one."""
+        b, n, d = masked_tokens.shape
+        merged = self.merge(masked_tokens.reshape(b, n // self.rate, self.rate * d))
         return merged, valid.reshape(b, -1, self.rate).any(-1)
 
 
@@ -65,6 +65,7 @@ class MultiScaleCrossAttention(nn.Module):
         if any(r < 1 for r in rates):
             raise ValueError(f"down-sampling rates must be >= 1, got {rates}")
         self.head_dim = dim // len(rates)
+        self.run_length = math.lcm(*rates)
         self.rate_groups = sorted({r: rates.count(r) for r in rates}.items())
         self.q_proj = nn.Linear(dim, dim)
         self.downsample = nn.ModuleList(TokenDownsampler(dim, r) for r, _ in self.rate_groups)
@@ -86,6 +87,10 @@ class MultiScaleCrossAttention(nn.Module):
         """query (B, Nq, D), memory (B, N, D), memory_valid (B, N) bool -> (B, Nq, D)."""
         b, nq, _ = query.shape
         q = self.q_proj(query).view(b, nq, -1, self.head_dim).transpose(1, 2)  # (B, H, Nq, dh)
+        # Zero the invalid tokens and pad to whole runs once for every rate group (padding is invalid).
+        pad = (-memory.shape[1]) % self.run_length
+        memory = F.pad(memory * memory_valid.unsqueeze(-1), (0, 0, 0, pad))
+        memory_valid = F.pad(memory_valid, (0, pad), value=False)
         outputs, head = [], 0
         for (_, n_heads), down, kv_proj, conv in zip(
             self.rate_groups, self.downsample, self.kv_proj, self.value_conv, strict=True

@@ -13,6 +13,7 @@ The network sees tensors only: the MLLM embedding arrives in the batch as `obser
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from importlib.resources import files
 
@@ -229,8 +230,10 @@ class OCIPolicy(PreTrainedPolicy):
         always = torch.ones(b, image_tokens.shape[1], dtype=torch.bool, device=image_tokens.device)
         parts, valid = [image_tokens], [always]
         if self.text_encoder is not None:
-            text_mask = batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
-            parts.append(self.text_encoder(batch[OBS_LANGUAGE_TOKENS], text_mask) + self.text_type_embed)
+            token_ids, text_mask = self._trim_text_padding(
+                batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
+            )
+            parts.append(self.text_encoder(token_ids, text_mask) + self.text_type_embed)
             valid.append(text_mask)
         state_token = None
         if self.state_proj is not None:
@@ -238,6 +241,24 @@ class OCIPolicy(PreTrainedPolicy):
             parts.append(state_token)
             valid.append(always[:, :1])
         return torch.cat(parts, dim=1), torch.cat(valid, dim=1), state_token
+
+    def _trim_text_padding(self, token_ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Drop the tail of instruction tokens that is padding in every row, as far as that changes nothing.
+
+        The tokenizer pads to `tokenizer_max_length` (96) while Kitchen's augmented instructions hold ~40-60
+        tokens, so most of M would be padding that every attention head still merges and projects. Cutting
+        whole runs of lcm(attention_rates) tokens keeps every later token (the state token) on the same run
+        boundaries, and keeping at least one all-padding run of the widest rate after the longest row keeps
+        each head's depth-wise convolution seeing zeros there, as at full length: the output is the same.
+        """
+        rates = self.config.attention_rates
+        filled = mask.any(0).nonzero()
+        longest = int(filled.max()) + 1 if len(filled) else 0
+        spare = token_ids.shape[1] - longest - max(rates)
+        if spare <= 0:
+            return token_ids, mask
+        keep = token_ids.shape[1] - spare // math.lcm(*rates) * math.lcm(*rates)
+        return token_ids[:, :keep], mask[:, :keep]
 
     def _predict(self, batch: dict[str, Tensor]) -> Tensor:
         self._check_batch(batch)
@@ -251,4 +272,5 @@ class OCIPolicy(PreTrainedPolicy):
         if state_token is not None:
             features.append(state_token)
         actions = self.head(torch.cat(features, dim=1).flatten(1))
-        return actions.view(b, self.config.chunk_size, self.action_dim)
+        # float32 even under autocast (use_amp): lerobot-eval hands the action to numpy, which has no bfloat16.
+        return actions.view(b, self.config.chunk_size, self.action_dim).float()

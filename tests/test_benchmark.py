@@ -13,6 +13,7 @@ from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes
 from lerobot_oci.benchmark.command import _models, check_budget
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan
+from lerobot_oci.benchmark.sensitivity import shift_boxes
 
 TINY_POLICY = (
     "--policy.image_encoder=resnet18",
@@ -64,6 +65,36 @@ def test_the_grid_pairs_each_variant_with_the_backends_it_can_use():
         plan(_budget(variants=("oci", "bogus")))
 
 
+def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_moved_25():
+    budget = BUDGETS["standard"]
+    cells = plan(budget)
+    columns = {f"{layout}/{demos}" for layout in ("fixed", "moved") for demos in (10, 25)}
+    by_row: dict[str, set] = {}
+    for cell in cells:
+        by_row.setdefault(cell.row, set()).add((cell.column, cell.seed))
+    every = {(column, seed) for column in columns for seed in (0, 1, 2)}
+    assert by_row.pop("plain") == every and by_row.pop("oci[tiny]") == every
+    moved_25 = {("moved/25", seed) for seed in (0, 1, 2)}
+    ablations = ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]")
+    assert by_row == dict.fromkeys(ablations, moved_25)
+    assert len(budget.tasks) * budget.eval_episodes * len(budget.seeds) >= 300, "episodes per row and column"
+    assert {c.seed for c in cells[: len(cells) // 3]} == {0}, "a run cut short has whole seeds"
+
+
+def test_the_steps_rule_trains_every_cell_the_same_number_of_epochs():
+    budget = BUDGETS["standard"]
+    # The recorded fixed-layout data: 25 demos x 5 tasks hold 5239 frames, 10 x 5 hold 2095. 30 epochs of
+    # batch 64: 30 x 5239 / 64 = 2455.8 -> 2456 steps, 30 x 2095 / 64 = 982.0 -> 983.
+    assert budget.epochs == 30
+    assert budget.training_steps(5239) == 2456
+    assert budget.training_steps(2095) == 983
+    assert _budget(steps=7).training_steps(5239) == 7
+    with pytest.raises(ValueError, match="either steps or epochs"):
+        _budget(epochs=3.0)
+    with pytest.raises(ValueError, match="either steps or epochs"):
+        _budget(steps=0)
+
+
 def test_statistics_pool_episodes_and_report_the_spread_over_seeds():
     figures = summarise([True] * 6 + [False] * 4, {0: [True] * 4 + [False], 1: [True] * 2 + [False] * 3})
     assert figures["mean"] == pytest.approx(60.0)
@@ -104,19 +135,36 @@ def test_eval_info_without_tasks_and_logs_are_read_strictly():
     assert final_loss("step:10 loss:0.873 grdn:0.8\nstep:20 loss:6.5e-02 grdn") == pytest.approx(0.065)
 
 
-def test_a_folder_holds_one_budget(tmp_path):
+def test_a_folder_holds_one_budget_whose_grid_may_grow(tmp_path):
     check_budget(tmp_path, _budget())
     check_budget(tmp_path, _budget())
     with pytest.raises(ValueError, match=r"other settings \(steps\); use another --out"):
         check_budget(tmp_path, _budget(steps=3))
+    check_budget(tmp_path, _budget(seeds=(0, 1), variants=("plain", "oci", "oci_no_fr", "blip2", "oci_no_abs")))
+    assert json.loads((tmp_path / "budget.json").read_text())["seeds"] == [0, 1], "the folder records the new grid"
+    with pytest.raises(ValueError, match=r"other settings \(eval_episodes\)"):
+        check_budget(tmp_path, _budget(eval_episodes=5))
+
+
+def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():
+    text = (
+        "Open the microwave [0.000, 0.398, 0.242, 0.684]. The microwave is on the left of the robotic arm "
+        "[0.445, 0.406, 0.734, 0.996]."
+    )
+    # x: +0.03 keeps both boxes inside; y: +0.03 would push the arm's bottom past 1, so both go up by 0.03.
+    assert shift_boxes(text, 0.03) == (
+        "Open the microwave [0.030, 0.368, 0.272, 0.654]. The microwave is on the left of the robotic arm "
+        "[0.475, 0.376, 0.764, 0.966]."
+    )
+    assert shift_boxes("open the microwave", 0.03) == "open the microwave"
 
 
 @pytest.mark.slow
 def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     """Two tasks, one demonstration each, 32 px, two training steps, one episode per task: every cell through
     `lerobot-train` and `lerobot-eval`, BLIP-2 skipped for want of weights, then a rerun that trains nothing."""
-    out = tmp_path / "bench"
-    result = benchmark(_budget(), out, workers=2)
+    out, records = tmp_path / "bench", tmp_path / "records"
+    result = benchmark(_budget(), out, workers=2, cells=records)
     keys = {cell["key"] for cell in result["cells"]}
     assert keys == {
         "plain-none-fixed-left-1demos-seed0",
@@ -129,6 +177,12 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
         assert set(cell["per_task"]) == {"light_switch", "bottom_burner"}
         assert cell["n_episodes"] == 2 and cell["final_loss"] is not None
         assert cell["success_rate"] == 0.0, "three steps cannot finish a Kitchen task"
+        assert cell["steps"] == 2 and cell["code"]["commit"] and "dirty" in cell["code"]
+        if cell["cell"]["variant"] == "plain":
+            assert cell["positions"] is None, "a plain instruction has no boxes to move"
+        else:
+            assert cell["positions"]["texts_changed"] == cell["positions"]["frames"] > 0
+            assert cell["positions"]["box_sensitivity"] >= 0
     oci_log = (out / "runs" / "oci-tiny-fixed-left-1demos-seed0" / "eval.log").read_text()
     assert oci_log.count("OCI augment: episode") == 2, "the MLLM is asked once per evaluation episode"
     for name in ("results.md", "results.png", "results.json"):
@@ -146,9 +200,10 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert set(performance["eval_memory"]) == {"offload_false", "offload_true"}
     assert "Run-time costs" in (out / "results.md").read_text()
 
-    before = {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()}
-    benchmark(_budget(), out, workers=2, measure=False)
-    assert {p.name: p.stat().st_mtime_ns for p in (out / "cells").iterdir()} == before, "finished cells are skipped"
+    before = {p.name: p.stat().st_mtime_ns for p in records.iterdir()}
+    assert not (out / "cells").exists(), "the records live where --cells says"
+    benchmark(_budget(), out, workers=2, measure=False, cells=records)
+    assert {p.name: p.stat().st_mtime_ns for p in records.iterdir()} == before, "finished cells are skipped"
 
 
 def test_the_command_refuses_bad_shards_and_model_pairs(tmp_path):

@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.expert import ScriptedExpert, rollout
+from lerobot_oci.envs.kitchen.scene import SceneCamera
 from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
 from lerobot_oci.instruction import box_iou
 
@@ -38,6 +39,21 @@ def test_observation_is_lerobot_raw_form(env):
     assert env.task == "microwave" and env.task_description == TASKS["microwave"].instruction
     assert info["is_success"] is False
     assert not np.array_equal(obs["pixels"]["left"], obs["pixels"]["right"])
+
+
+def test_render_reuses_the_observed_frame_until_the_scene_changes(env, monkeypatch):
+    obs, _ = env.reset(seed=5, options={"task": "light_switch"})
+    obs, *_ = env.step(env.action_space.sample() * 0.2)
+    renders = []
+    original = SceneCamera.render
+    monkeypatch.setattr(SceneCamera, "render", lambda camera, data: renders.append(1) or original(camera, data))
+    assert np.array_equal(env.render(), obs["pixels"]["left"]) and not renders, "the step's frame, not a new render"
+    assert np.array_equal(env.render(), env.render_views()["left"]), "and it is the current scene"
+    renders.clear()
+    moved = env.scene_state()
+    moved.qpos[0] += 0.3  # turn the arm's base: the picture changes
+    env.restore(moved)
+    assert not np.array_equal(env.render(), obs["pixels"]["left"]) and renders, "a restored scene is rendered anew"
 
 
 def test_same_seed_same_first_observation_and_expert_episode(env):

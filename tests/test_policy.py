@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import re
+from dataclasses import dataclass
 
+import draccus
 import pytest
 import torch
 from conftest import CAMERAS, features, raw_batch, tiny_config_kwargs
+from lerobot.optim import OptimizerConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.policies.factory import make_pre_post_processors
@@ -67,6 +71,22 @@ def test_text_encoder_runs_once_per_episode(tiny_t5):
     # A new instruction mid-episode is encoded too: the cache is keyed by the tokens, not by the step.
     policy.select_action(preprocessor(raw_batch(tasks=["slide the door", "open the hinge cabinet"])))
     assert len(calls) == 4
+
+
+def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5):
+    """The policy cuts the batch's all-padding tail of instruction tokens; a row alone (cut short) and beside
+    a row that fills the token budget (not cut at all) must get the same action."""
+    policy, preprocessor, _ = _policy(tiny_t5, use_feature_reuse=True, mllm_embedding_dim=16)
+    short, long = "open the microwave", " ".join(["slide the cabinet door"] * 20)
+    alone = preprocessor(raw_batch(batch_size=1, tasks=[short]))
+    paired = preprocessor(raw_batch(batch_size=1, tasks=[long]))
+    assert paired["observation.language.attention_mask"].all(), "the long row fills the 48-token budget"
+    assert alone["observation.language.attention_mask"].sum() < 16, "the short row leaves most of it padding"
+    embedding = torch.randn(1, 3, 16)
+    together = {key: torch.cat([alone[key], paired[key]]) for key in alone if isinstance(alone[key], torch.Tensor)}
+    by_itself = policy.predict_action_chunk({**alone, OBS_MLLM_EMBEDDING: embedding})
+    beside_the_long_row = policy.predict_action_chunk({**together, OBS_MLLM_EMBEDDING: embedding.repeat(2, 1, 1)})
+    torch.testing.assert_close(beside_the_long_row[:1], by_itself, rtol=1e-5, atol=1e-6)
 
 
 def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
@@ -145,6 +165,27 @@ def test_checkpoint_of_another_policy_type_is_refused(tmp_path):
     act.save_pretrained(tmp_path)
     with pytest.raises(ValueError, match="holds a 'act' policy, not an 'oci' one"):
         OCIPolicy.from_pretrained(tmp_path)
+
+
+@dataclass
+class _TrainConfigPart:
+    """The field of lerobot-train's TrainPipelineConfig that holds the optimizer, as draccus stores it."""
+
+    optimizer: OptimizerConfig
+
+
+def test_the_optimizer_preset_is_fused_adamw_and_survives_a_train_config_round_trip(tiny_t5, tmp_path):
+    preset = OCIConfig(**tiny_config_kwargs(tiny_t5)).get_optimizer_preset()
+    path = tmp_path / "train_config.json"
+    with path.open("w") as handle, draccus.config_type("json"):  # as lerobot-train saves train_config.json
+        draccus.dump(_TrainConfigPart(preset), handle)
+    assert json.loads(path.read_text())["optimizer"]["type"] == "adamw_fused"
+    with path.open() as handle, draccus.config_type("json"):
+        loaded = draccus.load(_TrainConfigPart, handle).optimizer
+    assert loaded == preset
+    optimizer = loaded.build([torch.nn.Parameter(torch.zeros(3))])
+    assert isinstance(optimizer, torch.optim.AdamW) and optimizer.defaults["fused"] is True
+    assert optimizer.defaults["lr"] == 1e-4 and optimizer.defaults["weight_decay"] == 1e-4
 
 
 def test_config_rejects_inconsistent_settings(tiny_t5):

@@ -2,13 +2,17 @@
 
 `quick` fits 2 CPU cores in under an hour: one view, the fixed layout, 25 demonstrations, one seed, four
 variants (five cells with the two backends) and 1000 training steps, so its numbers are noisy and every output
-says so. `full` is the protocol (both views, both layouts, 10 and 25 demonstrations, three seeds, every
-variant, 50 evaluation episodes per task): weeks of CPU, a day or two on a GPU, run cell by cell (each finished
-cell is saved; a rerun skips it; `--workers` and `--shard` split the grid).
+says so. `standard` is the smallest grid that can tell OCI from plain: the left view, both layouts, 10 and 25
+demonstrations, three seeds, 20 evaluation episodes per task, `plain` and `oci[tiny]` in every column and the
+ablations and the oracle in `moved/25`; each cell trains a fixed number of epochs (the steps rule) in bf16
+autocast. `full` is the protocol (both views, every variant, 50 evaluation episodes per task): weeks of CPU, a
+day or two on a GPU. Every budget runs cell by cell (each finished cell is saved; a rerun skips it;
+`--workers` and `--shard` split the grid).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 LAYOUT_NOISE = {"fixed": 0.0, "moved": 0.05}
@@ -24,7 +28,6 @@ class Budget:
     seeds: tuple[int, ...]
     variants: tuple[str, ...]
     backends: tuple[str, ...]
-    steps: int
     batch_size: int
     eval_episodes: int
     """Evaluation episodes per task (the cell's success rate is over len(tasks) times this)."""
@@ -34,6 +37,14 @@ class Budget:
     train_flags: tuple[str, ...] = ()
     """Extra `lerobot-train` flags for every cell (e.g. a smaller network for a smoke test)."""
     eval_flags: tuple[str, ...] = ()
+    steps: int = 0
+    """Training steps of every cell (set this or `epochs`)."""
+    epochs: float = 0.0
+    """Passes over each cell's own demonstrations: steps = ceil(epochs x frames / batch_size), so a 10-demo
+    cell trains on as many repeats of its data as a 25-demo one (set this or `steps`)."""
+    only: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """Rows that run in some columns only, e.g. `("oci_no_abs[tiny]", ("moved/25",))`; rows not named here
+    run in every `layout/demos` column."""
     noisy: bool = False
     """Whether the budget is too small for its numbers to be read as the method's."""
 
@@ -41,12 +52,27 @@ class Budget:
         unknown = [layout for layout in self.layouts if layout not in LAYOUT_NOISE]
         if unknown:
             raise ValueError(f"unknown layout(s) {unknown}; choose from {sorted(LAYOUT_NOISE)}")
-        if min(self.demos) < 1 or self.steps < 1 or self.eval_episodes < 1:
-            raise ValueError("demos, steps and eval_episodes must be at least 1")
+        if min(self.demos) < 1 or self.eval_episodes < 1:
+            raise ValueError("demos and eval_episodes must be at least 1")
+        if (self.steps > 0) == (self.epochs > 0):
+            raise ValueError(f"a budget sets either steps or epochs (got steps={self.steps}, epochs={self.epochs})")
+
+    def runs_in(self, row: str, column: str) -> bool:
+        """Whether the row (`variant` or `variant[backend]`) has a cell in the `layout/demos` column."""
+        columns = dict(self.only).get(row)
+        return columns is None or column in columns
+
+    def training_steps(self, frames: int) -> int:
+        """The steps rule for a cell whose demonstrations hold `frames` frames."""
+        return self.steps or math.ceil(self.epochs * frames / self.batch_size)
 
     def with_overrides(self, **changes) -> Budget:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
+
+STANDARD_EPOCHS = 30.0
+"""The standard budget's steps rule (README, "The steps rule"): in the pilot run, the plain policy's loss on
+held-out demonstrations, averaged over three evaluations, stays within 25 % of its lowest from 31 epochs on."""
 
 ALL_TASKS = ("slide_cabinet", "hinge_cabinet", "light_switch", "bottom_burner", "microwave")
 
@@ -64,6 +90,24 @@ BUDGETS = {
         batch_size=64,
         eval_episodes=10,
         noisy=True,
+    ),
+    "standard": Budget(
+        name="standard",
+        tasks=ALL_TASKS,
+        views=("left",),
+        layouts=("fixed", "moved"),
+        demos=(10, 25),
+        seeds=(0, 1, 2),
+        variants=("plain", "oci", "oci_no_abs", "oci_no_rel", "oci_no_fr"),
+        backends=("tiny", "sim"),
+        only=tuple(
+            (row, ("moved/25",))
+            for row in ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]")
+        ),
+        epochs=STANDARD_EPOCHS,
+        batch_size=64,
+        eval_episodes=20,
+        train_flags=("--policy.use_amp=true",),
     ),
     "full": Budget(
         name="full",

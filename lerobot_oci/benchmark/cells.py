@@ -34,16 +34,26 @@ class Cell:
         """The table row: the variant and the backend that rewrote its instructions."""
         return self.variant if self.backend is None else f"{self.variant}[{self.backend}]"
 
+    @property
+    def column(self) -> str:
+        """The results column: `layout/demos`."""
+        return f"{self.layout}/{self.demos}"
+
 
 def dataset_name(layout: str, view: str) -> str:
     return f"kitchen-{layout}-{view}"
 
 
+def training_episodes(cell: Cell, budget: Budget) -> list[int]:
+    """The cell's first `demos` demonstrations of each task (the recorded episodes are round-robin)."""
+    return list(range(cell.demos * len(budget.tasks)))
+
+
 def train_command(
-    cell: Cell, budget: Budget, data_root: Path, output: Path, embedding_dim: int | None, device: str
+    cell: Cell, budget: Budget, data_root: Path, output: Path, embedding_dim: int | None, device: str, steps: int
 ) -> list[str]:
-    """`lerobot-train` on the cell's first `demos` demonstrations of each task (episodes are round-robin)."""
-    episodes = ",".join(str(i) for i in range(cell.demos * len(budget.tasks)))
+    """`lerobot-train` on the cell's demonstrations for `steps` steps (the budget's steps rule)."""
+    episodes = ",".join(map(str, training_episodes(cell, budget)))
     return [
         "lerobot-train",
         f"--dataset.repo_id=local/{dataset_name(cell.layout, cell.view)}",
@@ -54,10 +64,10 @@ def train_command(
         f"--policy.device={device}",
         *VARIANTS[cell.variant].policy_flags(cell.backend, embedding_dim),
         *budget.train_flags,
-        f"--steps={budget.steps}",
+        f"--steps={steps}",
         f"--batch_size={budget.batch_size}",
-        f"--save_freq={budget.steps}",
-        f"--log_freq={max(1, budget.steps // 20)}",
+        f"--save_freq={steps}",
+        f"--log_freq={max(1, steps // 20)}",
         f"--num_workers={budget.num_workers}",
         f"--seed={cell.seed}",
         f"--output_dir={output}",

@@ -46,26 +46,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="the policies' device (cpu, cuda)")
     parser.add_argument("--mllm-model", action="append", default=[], help="backend=model (Hub id or folder)")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished cells")
+    parser.add_argument(
+        "--cells", type=Path, default=None, help="folder for the finished cells' records (default OUT/cells)"
+    )
 
 
-def check_budget(out: Path, budget: Budget) -> None:
-    """A folder holds one budget: cells of another one must not be mixed into its tables."""
-    path = out / BUDGET_FILE
+GRID = ("layouts", "views", "demos", "seeds", "variants", "backends", "only")
+"""Budget fields that only add or drop cells: a folder's budget may grow along these; every other field
+changes how each cell is trained or evaluated."""
+
+
+def check_budget(folder: Path, budget: Budget) -> None:
+    """A folder of cells holds one budget: cells trained or evaluated another way must not be mixed into its
+    tables. The grid may grow (another variant, more seeds); the folder then records the new grid."""
+    path = folder / BUDGET_FILE
     wanted = json.loads(json.dumps(asdict(budget)))
-    if path.exists():
-        found = json.loads(path.read_text())
-        if found != wanted:
-            changed = sorted(k for k in wanted if found.get(k) != wanted[k])
-            raise ValueError(
-                f"{out} holds a benchmark run with other settings ({', '.join(changed)}); use another --out"
-            )
-    else:
-        out.mkdir(parents=True, exist_ok=True)
+    found = json.loads(path.read_text()) if path.exists() else wanted
+    changed = sorted(k for k in wanted if found.get(k) != wanted[k] and k not in GRID)
+    if changed:
+        raise ValueError(
+            f"{folder} holds a benchmark run with other settings ({', '.join(changed)}); use another --out"
+        )
+    if found != wanted or not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(wanted, indent=1))
 
 
-def finished(budget: Budget, out: Path) -> list[dict]:
-    layout = Layout(out)
+def finished(budget: Budget, out: Path, cells: Path | None = None) -> list[dict]:
+    layout = Layout(out, cells)
     return [json.loads(layout.result(c).read_text()) for c in plan(budget) if layout.result(c).exists()]
 
 
@@ -80,12 +88,16 @@ def report(budget: Budget, out: Path, records: list[dict], failed: list[str], pe
     return write_report(budget, out, records, skipped, failed, performance)
 
 
-def benchmark(budget: Budget, out: Path, report_only: bool = False, measure: bool = True, **options) -> dict:
+def benchmark(
+    budget: Budget, out: Path, report_only: bool = False, measure: bool = True, cells: Path | None = None, **options
+) -> dict:
     """Run (or resume) the budget's cells, measure the run-time costs on their checkpoints (`measure`), and
     write the report; raises if a cell failed, after reporting the others."""
     check_budget(out, budget)
-    failed = [] if report_only else run_benchmark(budget, out, **options)
-    records = finished(budget, out)
+    if cells is not None:
+        check_budget(cells, budget)
+    failed = [] if report_only else run_benchmark(budget, out, cells=cells, **options)
+    records = finished(budget, out, cells)
     performance_path = out / PERFORMANCE_FILE
     if measure and not report_only:
         write_result(performance_path, performance_report(budget, records, out, BIN))
@@ -106,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         shard=args.shard,
         device=args.device,
         models=_models(args.mllm_model),
+        cells=args.cells,
     )
     print((args.out / "results.md").read_text())
     return 0

@@ -119,6 +119,8 @@ def _first(records: list[dict], variant: str, backend: str | None = None) -> dic
 def performance_report(budget: Budget, records: list[dict], out: Path, bin_dir: Path, steps: int = 30) -> dict:
     """Figures from the first OCI cell (feature reuse) and its no-feature-reuse twin (or the plain policy)."""
     report: dict = {"train_samples_per_s": summarise_throughput(records), "latency": {}, "eval_memory": {}}
+    # Records carried over from another machine (a resumed run) have no checkpoint here.
+    records = [r for r in records if Path(r["checkpoint"]).exists()]
     with_fr = _first(records, "oci")
     without_fr = (_first(records, "oci_no_fr", with_fr["cell"]["backend"]) if with_fr else None) or _first(
         records, "plain"

@@ -5,17 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
-import subprocess
-import sys
 from collections import defaultdict
 from dataclasses import asdict
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from lerobot_oci.benchmark.budgets import Budget
 from lerobot_oci.benchmark.cells import EVAL_SEED, Cell
+from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.variants import VARIANTS
 
 PAPER = {  # Franka Kitchen, 5 tasks x 2 views, success % with (10, 25) demonstrations (paper Tables I, II)
@@ -51,10 +47,13 @@ def aggregate(records: list[dict]) -> dict:
     seeds: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     per_task: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     per_view: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    sensitivity: dict = defaultdict(lambda: defaultdict(list))
     for record in records:
         cell = record["cell"]
         row = Cell(**cell).row
-        column = f"{cell['layout']}/{cell['demos']}"
+        column = Cell(**cell).column
+        if record.get("positions"):
+            sensitivity[row][column].append(record["positions"]["box_sensitivity"])
         for task, result in record["per_task"].items():
             pooled[row][column] += result["successes"]
             seeds[row][column][cell["seed"]] += result["successes"]
@@ -63,11 +62,18 @@ def aggregate(records: list[dict]) -> dict:
     rows = {}
     for row, columns in pooled.items():
         rows[row] = {
-            "columns": {c: summarise(s, seeds[row][c]) for c, s in columns.items()},
+            "columns": {
+                c: summarise(s, seeds[row][c]) | _mean_sensitivity(sensitivity[row][c]) for c, s in columns.items()
+            },
             "per_task": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
             "per_view": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
         }
     return rows
+
+
+def _mean_sensitivity(values: list[float]) -> dict:
+    """The mean box sensitivity of a row's cells in one column (see `sensitivity.py`), when measured."""
+    return {"box_sensitivity": sum(values) / len(values)} if values else {}
 
 
 def _variant(row: str) -> str:
@@ -83,18 +89,30 @@ def _columns(budget: Budget) -> list[str]:
     return [f"{layout}/{demos}" for layout in budget.layouts for demos in budget.demos]
 
 
+def _training(budget: Budget) -> str:
+    return f"{budget.steps} training steps" if budget.steps else f"{budget.epochs:g} training epochs"
+
+
+def _success(figures: dict | None) -> str:
+    if figures is None:
+        return "–"
+    spread = f" (sd {figures['seed_std']:.1f})" if figures["seed_std"] is not None else ""
+    return f"{figures['mean']:.1f} ± {figures['se']:.1f}{spread}"
+
+
 def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
     columns = _columns(budget)
     heading = " | ".join(f"{c.split('/')[0]}, {c.split('/')[1]} demos" for c in columns)
     lines = []
     if budget.noisy:
         lines.append(
-            f"**Budget `{budget.name}`: a noisy, shortened run** ({budget.steps} training steps, "
+            f"**Budget `{budget.name}`: a noisy, shortened run** ({_training(budget)}, "
             f"{len(budget.seeds)} seed(s), {budget.eval_episodes} episodes per task); read differences against "
             "the standard errors.\n"
         )
     lines.append(
-        f"Success % (mean ± binomial standard error over the pooled episodes) averaged over "
+        f"Success % (mean ± binomial standard error over the pooled episodes; sd: the spread of the seeds' means) "
+        f"averaged over "
         f"{len(budget.tasks)} tasks, views {', '.join(budget.views)}, seeds {', '.join(map(str, budget.seeds))}; "
         f"{budget.eval_episodes} evaluation episodes per task and cell. The MLLM backend is named in each row.\n"
     )
@@ -111,20 +129,28 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
         ]
         for row in sorted(table_rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
             cells = [rows[row]["columns"].get(c) for c in columns]
-            shown = [f"{c['mean']:.1f} ± {c['se']:.1f}" if c else "–" for c in cells]
+            shown = [_success(c) for c in cells]
             paper = PAPER.get(_variant(row))
             lines.append(f"| {_label(row)} | {' | '.join(shown)} | {f'{paper[0]} / {paper[1]}' if paper else '–'} |")
         lines.append("")
-    lines += ["### Per task\n"]
+    lines += [
+        "### Per task\n",
+        "Box sensitivity: how far the action moves when every box in the instruction moves by 0.03 (4 px), over "
+        "the spread of the actions across frames (mean of the row's cells; `sensitivity.py`).\n",
+    ]
     for column in columns:
         lines += [
             f"{column.split('/')[0]} layout, {column.split('/')[1]} demos:\n",
-            f"| method | {' | '.join(budget.tasks)} |",
-            "|---" * (len(budget.tasks) + 1) + "|",
+            f"| method | {' | '.join(budget.tasks)} | box sensitivity |",
+            "|---" * (len(budget.tasks) + 2) + "|",
         ]
         for row in sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
-            tasks = rows[row]["per_task"].get(column, {})
+            if column not in rows[row]["columns"]:
+                continue
+            tasks = rows[row]["per_task"][column]
             shown = [f"{tasks[t]['mean']:.0f} ± {tasks[t]['se']:.0f}" if t in tasks else "–" for t in budget.tasks]
+            sensitivity = rows[row]["columns"][column].get("box_sensitivity")
+            shown.append("–" if sensitivity is None else f"{sensitivity:.3f}")
             lines.append(f"| {_label(row)} | {' | '.join(shown)} |")
         lines.append("")
     if skipped:
@@ -170,32 +196,6 @@ def chart(budget: Budget, rows: dict, path: Path) -> None:
     fig.tight_layout(rect=(0, (0.15 + 0.2 * math.ceil(len(labels) / ncol)) / fig.get_figheight(), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def provenance() -> dict:
-    here = Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True
-        )
-        git = {"commit": commit.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
-    except (OSError, subprocess.CalledProcessError):
-        git = {"commit": None, "dirty": None}
-    packages = ("lerobot", "lerobot_policy_oci", "torch", "transformers", "mujoco", "gymnasium_robotics")
-    return {
-        **git,
-        "versions": {name: _version(name) for name in packages} | {"python": platform.python_version()},
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
-        "command": " ".join(sys.argv),
-    }
-
-
-def _version(name: str) -> str | None:
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return None
 
 
 def performance_markdown(performance: dict) -> str:

@@ -25,9 +25,12 @@ from lerobot_oci.benchmark.cells import (
     final_loss,
     successes_per_task,
     train_command,
+    training_episodes,
     write_result,
 )
 from lerobot_oci.benchmark.performance import train_throughput
+from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.sensitivity import box_sensitivity
 from lerobot_oci.benchmark.variants import backends_for, resolve_variants
 
 COMPLETE_MARKER = ".benchmark_complete"
@@ -41,9 +44,11 @@ class CellFailed(RuntimeError):
 
 @dataclass
 class Layout:
-    """Where a benchmark run keeps its parts."""
+    """Where a benchmark run keeps its parts: everything under `out`, except the finished cells' records,
+    which may live elsewhere (`cells`, e.g. in the repository, so that a run resumes on another machine)."""
 
     out: Path
+    cells: Path | None = None
 
     def data(self, layout: str, view: str) -> Path:
         return self.out / "data" / dataset_name(layout, view)
@@ -52,7 +57,7 @@ class Layout:
         return self.out / "runs" / cell.key
 
     def result(self, cell: Cell) -> Path:
-        return self.out / "cells" / f"{cell.key}.json"
+        return (self.cells or self.out / "cells") / f"{cell.key}.json"
 
 
 @dataclass
@@ -65,15 +70,17 @@ class BackendInfo:
 
 
 def plan(budget: Budget) -> list[Cell]:
-    """Every cell of the budget, in a stable order."""
+    """Every cell of the budget in a stable order, seed by seed, so a run cut short has whole seeds."""
     cells = []
-    for variant in resolve_variants(list(budget.variants)):
-        for backend in backends_for(variant, list(budget.backends)):
-            for layout in budget.layouts:
-                for view in budget.views:
-                    for demos in budget.demos:
-                        for seed in budget.seeds:
-                            cells.append(Cell(variant.name, backend, layout, view, demos, seed))
+    for seed in budget.seeds:
+        for variant in resolve_variants(list(budget.variants)):
+            for backend in backends_for(variant, list(budget.backends)):
+                for layout in budget.layouts:
+                    for view in budget.views:
+                        for demos in budget.demos:
+                            cell = Cell(variant.name, backend, layout, view, demos, seed)
+                            if budget.runs_in(cell.row, cell.column):
+                                cells.append(cell)
     return cells
 
 
@@ -130,6 +137,14 @@ def prepare_backends(budget: Budget, layout: Layout, models: dict[str, str]) -> 
     return infos
 
 
+def frames_in(root: Path, episodes: list[int]) -> int:
+    """How many frames these episodes of the dataset at `root` hold."""
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    lengths = LeRobotDatasetMetadata(f"local/{root.name}", root=root).episodes["length"]
+    return sum(lengths[i] for i in episodes)
+
+
 def _run_logged(command: list[str], log: Path, threads: int) -> str:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     env.setdefault("MUJOCO_GL", "egl")
@@ -151,7 +166,9 @@ def run_cell(
     run.mkdir(parents=True)
     data = layout.data(cell.layout, cell.view)
     embedding_dim = backend.embedding_dim if backend else None
-    train = train_command(cell, budget, data, run / "train", embedding_dim, device) + (backend.flags if backend else [])
+    steps = budget.training_steps(frames_in(data, training_episodes(cell, budget)))
+    train = train_command(cell, budget, data, run / "train", embedding_dim, device, steps)
+    train += backend.flags if backend else []
     start = time.monotonic()
     train_log = _run_logged(train, run / "train.log", threads)
     train_seconds = time.monotonic() - start
@@ -164,12 +181,15 @@ def run_cell(
     record = cell_record(
         cell,
         successes_per_task(eval_info),
+        steps=steps,
         train_seconds=round(train_seconds, 1),
         eval_seconds=round(eval_seconds, 1),
+        positions=box_sensitivity(checkpoint),
         final_loss=final_loss(train_log),
         train_samples_per_s=train_throughput(train_log, budget.batch_size),
         commands={"train": " ".join(train), "eval": " ".join(evaluate)},
         checkpoint=str(checkpoint),
+        code=provenance(),
     )
     write_result(layout.result(cell), record)
     return record
@@ -183,10 +203,11 @@ def run_benchmark(
     shard: tuple[int, int] = (0, 1),
     device: str = "cpu",
     models: dict[str, str] | None = None,
+    cells: Path | None = None,
 ) -> list[str]:
     """Run (or resume) every cell of this shard; the keys of the cells that failed (already logged)."""
     out = Path(out)
-    layout = Layout(out)
+    layout = Layout(out, cells)
     record_datasets(budget, layout, workers=max(2, workers))
     backends = prepare_backends(budget, layout, models or {})
     write_result(out / BACKENDS_FILE, {name: asdict(info) for name, info in backends.items()})

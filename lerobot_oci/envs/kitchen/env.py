@@ -75,6 +75,7 @@ class FrankaKitchenEnv(gym.Env):
         self.kitchen_offset = np.zeros(3)
         self.current_task: KitchenTask = self.tasks[0]
         self._steps = 0
+        self._observed_frame: np.ndarray | None = None  # the first view as the last observation rendered it
 
         image = spaces.Box(0, 255, (self.image_size, self.image_size, 3), dtype=np.uint8)
         self.observation_space = spaces.Dict(
@@ -131,7 +132,11 @@ class FrankaKitchenEnv(gym.Env):
         return {name: self._camera(name).render(self.data) for name in self.view_names}
 
     def render(self) -> np.ndarray:
-        """The first view, for `lerobot-eval`'s videos."""
+        """The first view, for `lerobot-eval`'s videos: the frame the last observation already rendered, if
+        the scene has not changed since (lerobot-eval calls this right after every reset and step, and a
+        second render of the same state would double the cost of the episodes it films)."""
+        if self._observed_frame is not None:
+            return self._observed_frame
         return self._camera(self.view_names[0]).render(self.data)
 
     def object_boxes(self, view: str) -> dict[str, np.ndarray]:
@@ -156,6 +161,7 @@ class FrankaKitchenEnv(gym.Env):
     def set_camera_view(self, name: str, view: CameraView) -> None:
         """Render (and box) the named view from `view` instead of its fixed pose, e.g. a jittered one."""
         self._camera(name).set_view(view)
+        self._observed_frame = None
 
     def scene_state(self) -> KitchenSceneState:
         """The simulator state the boxes follow from (what `environment_state` carries)."""
@@ -169,6 +175,7 @@ class FrankaKitchenEnv(gym.Env):
         self._place_kitchen(state.kitchen_offset[:2])
         self.data.qpos[:] = state.qpos
         mujoco.mj_forward(self.model, self.data)
+        self._observed_frame = None
 
     def close(self) -> None:
         for camera in self._cameras.values():
@@ -205,8 +212,10 @@ class FrankaKitchenEnv(gym.Env):
         self._robot.set_state(self.data.qpos.copy(), np.zeros(self.model.nv))
 
     def _observation(self, robot_obs: np.ndarray) -> dict[str, Any]:
+        views = self.render_views()
+        self._observed_frame = views[self.view_names[0]]
         return {
-            "pixels": self.render_views(),
+            "pixels": views,
             "agent_pos": robot_obs[:ARM_JOINTS].astype(np.float32),
             "environment_state": self.scene_state().to_vector(),
         }

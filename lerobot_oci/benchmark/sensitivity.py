@@ -1,0 +1,84 @@
+"""Do the positions in the text reach the action? The box sensitivity of a trained OCI checkpoint.
+
+On frames of its own training data, the policy acts once on the augmented instructions it was trained with
+and once with every box in them moved by `shift` in x and y (0.03 is 4 px of a 128 px frame, more than the
+moved layout shifts an object). The figure is the mean change of the action over the spread of the actions
+across those frames, both in the policy's normalised units: near 0 means the policy ignores where the text
+says things are; as large as 1 means a box moves the action as much as a different frame does.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.lerobot_types import TransitionKey
+from lerobot.processor import TokenizerProcessorStep
+from lerobot.processor.converters import create_transition
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+from lerobot_oci.instruction import format_box, parse_box
+
+_BOX = re.compile(r"\[[^\[\]]*\]")
+
+
+def shift_boxes(text: str, shift: float) -> str:
+    """The text with every box in it (the robot's included, so the directions stay true) moved by `shift`
+    in x and in y, each axis towards whichever side keeps all of them inside the image."""
+    boxes = [parse_box(match[0]) for match in _BOX.finditer(text)]
+    if not boxes:
+        return text
+    offsets = []
+    for low, high in ((0, 2), (1, 3)):
+        fits = [d for d in (shift, -shift) if all(b[low] + d >= 0 and b[high] + d <= 1 for b in boxes)]
+        offsets.append(fits[0] if fits else 0.0)
+    dx, dy = offsets
+    return _BOX.sub(lambda m: format_box(_moved(parse_box(m[0]), dx, dy)), text)
+
+
+def _moved(box, dx: float, dy: float):
+    return (box[0] + dx, box[1] + dy, box[2] + dx, box[3] + dy)
+
+
+def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0) -> dict | None:
+    """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on (None for a
+    policy whose instructions carry no boxes)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    if not (config.augment_instruction and config.use_absolute_position):
+        return None
+    config.pretrained_path = checkpoint
+    train = TrainPipelineConfig.from_pretrained(checkpoint)
+    dataset = LeRobotDataset(train.dataset.repo_id, root=train.dataset.root, episodes=train.dataset.episodes)
+    policy = make_policy(config, ds_meta=dataset.meta)
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    tokenizer = next(step for step in preprocessor.steps if isinstance(step, TokenizerProcessorStep))
+
+    picked = np.random.default_rng(seed).choice(len(dataset), size=min(frames, len(dataset)), replace=False)
+    batch = preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
+    shifted_text = [shift_boxes(text, shift) for text in batch["task"]]
+    tokens = tokenizer(create_transition(observation={}, complementary_data={"task": shifted_text}))
+    tokens = tokens[TransitionKey.OBSERVATION]
+    shifted = {
+        **batch,
+        OBS_LANGUAGE_TOKENS: tokens[OBS_LANGUAGE_TOKENS],
+        OBS_LANGUAGE_ATTENTION_MASK: tokens[OBS_LANGUAGE_ATTENTION_MASK],
+    }
+    policy.reset()
+    actions = policy.predict_action_chunk(batch)[:, 0]
+    policy.reset()
+    moved = policy.predict_action_chunk(shifted)[:, 0]
+    spread = (actions - actions.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
+    change = (moved - actions).norm(dim=-1).mean()
+    return {
+        "box_sensitivity": float(change / spread),
+        "shift": shift,
+        "frames": len(picked),
+        "texts_changed": sum(a != b for a, b in zip(batch["task"], shifted_text, strict=True)),
+    }
