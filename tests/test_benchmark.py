@@ -79,15 +79,16 @@ def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_mov
     assert by_row == dict.fromkeys(ablations, moved_25)
     assert len(budget.tasks) * budget.eval_episodes * len(budget.seeds) >= 300, "episodes per row and column"
     assert {c.seed for c in cells[: len(cells) // 3]} == {0}, "a run cut short has whole seeds"
+    assert [c.row for c in cells[:2]] == ["plain", "oci[tiny]"] and cells[0].column == "moved/25", "the first pair"
 
 
 def test_the_steps_rule_trains_every_cell_the_same_number_of_epochs():
     budget = BUDGETS["standard"]
-    # The recorded fixed-layout data: 25 demos x 5 tasks hold 5239 frames, 10 x 5 hold 2095. 30 epochs of
-    # batch 64: 30 x 5239 / 64 = 2455.8 -> 2456 steps, 30 x 2095 / 64 = 982.0 -> 983.
-    assert budget.epochs == 30
-    assert budget.training_steps(5239) == 2456
-    assert budget.training_steps(2095) == 983
+    # The recorded fixed-layout data: 25 demos x 5 tasks hold 5239 frames, 10 x 5 hold 2095. 60 epochs of
+    # batch 64: 60 x 5239 / 64 = 4911.6 -> 4912 steps, 60 x 2095 / 64 = 1964.1 -> 1965.
+    assert budget.epochs == 60
+    assert budget.training_steps(5239) == 4912
+    assert budget.training_steps(2095) == 1965
     assert _budget(steps=7).training_steps(5239) == 7
     with pytest.raises(ValueError, match="either steps or epochs"):
         _budget(epochs=3.0)

@@ -70,9 +70,9 @@ class Budget:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 
-STANDARD_EPOCHS = 30.0
-"""The standard budget's steps rule (README, "The steps rule"): in the pilot run, the plain policy's loss on
-held-out demonstrations, averaged over three evaluations, stays within 25 % of its lowest from 31 epochs on."""
+STANDARD_EPOCHS = 60.0
+"""The standard budget's steps rule (README, "The steps rule"): in the pilot run the plain policy's success
+rose from 36 % at 30 epochs to 56 % at 61, most on the long tasks, while its held-out loss had flattened."""
 
 ALL_TASKS = ("slide_cabinet", "hinge_cabinet", "light_switch", "bottom_burner", "microwave")
 

@@ -70,7 +70,9 @@ class BackendInfo:
 
 
 def plan(budget: Budget) -> list[Cell]:
-    """Every cell of the budget in a stable order, seed by seed, so a run cut short has whole seeds."""
+    """Every cell of the budget in a stable order: seed by seed, so a run cut short has whole seeds, and
+    within a seed the columns with more demonstrations first, the moved layout (where positions should pay)
+    before the fixed one, so its first cells already pair OCI with plain where it matters most."""
     cells = []
     for seed in budget.seeds:
         for variant in resolve_variants(list(budget.variants)):
@@ -81,7 +83,7 @@ def plan(budget: Budget) -> list[Cell]:
                             cell = Cell(variant.name, backend, layout, view, demos, seed)
                             if budget.runs_in(cell.row, cell.column):
                                 cells.append(cell)
-    return cells
+    return sorted(cells, key=lambda c: (c.seed, -c.demos, c.layout != "moved"))
 
 
 def record_datasets(budget: Budget, layout: Layout, workers: int) -> None:
