@@ -70,6 +70,10 @@ class OCIConfig(PreTrainedConfig):
         use_absolute_position / use_relative_position: keep the boxes / the direction sentences in the
             augmented text (the paper's ablations).
         mllm: which backend augments the instruction (`--policy.mllm.backend=...`).
+        box_tokens: beyond the paper: also give the policy the augmented instruction's boxes as numbers, one
+            Fourier-encoded token per box (the robot's and up to `max_grounded_objects` objects'), beside the
+            text (`box_tokens.py`).
+        box_token_frequencies: octaves of the boxes' Fourier encoding.
     """
 
     n_obs_steps: int = 1
@@ -112,6 +116,9 @@ class OCIConfig(PreTrainedConfig):
     use_absolute_position: bool = True
     use_relative_position: bool = True
     mllm: MLLMConfig = field(default_factory=MLLMConfig)
+    box_tokens: bool = False
+    max_grounded_objects: int = 3
+    box_token_frequencies: int = 8
 
     loss: str = "mse"
 
@@ -150,6 +157,11 @@ class OCIConfig(PreTrainedConfig):
             raise ValueError("finetune_last_stage=true only applies to a frozen trunk (freeze_image_encoder=true)")
         if self.augment_instruction and not self.use_language:
             raise ValueError("augment_instruction=true rewrites an instruction that use_language=false never reads")
+        if self.box_tokens and not self.augment_instruction:
+            raise ValueError(
+                "box_tokens=true reads the boxes of the augmented instruction; set augment_instruction=true "
+                "(and an MLLM backend that grounds objects)"
+            )
         if self.augment_instruction and self.mllm.backend == "none":
             raise ValueError(
                 "augment_instruction=true needs an MLLM backend, but --policy.mllm.backend is 'none' "

@@ -2,7 +2,8 @@
 
 The network (paper, "Overview of the Framework" and "Feature Reuse Mechanism"):
 
-    M   = concat(image tokens of every view, text tokens, state token)        (B, N, D')
+    M   = concat(image tokens of every view, text tokens, state token
+                 [, one token per grounded box: box_tokens, beyond the paper])  (B, N, D')
     R   = CrossAttention(learned readout queries -> M)                       (B, n_readout, D')
     F   = FeatureReuse(E_mllm, M), mean over its tokens     [use_feature_reuse] (B, D')
     a   = MLP3_ReLU(concat(R, F, state token))                               (B, chunk * action_dim)
@@ -28,12 +29,13 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch import Tensor, nn
 
 from lerobot_oci.augmentation import random_shift
+from lerobot_oci.box_tokens import BoxTokens
 from lerobot_oci.configuration_oci import OCIConfig
+from lerobot_oci.constants import OBS_GROUNDED_BOXES, OBS_MLLM_EMBEDDING
 from lerobot_oci.encoders import ImageEncoder, TextEncoder
 from lerobot_oci.episodes import start_rollout
 from lerobot_oci.feature_reuse import CrossAttentionBlock, FeatureReuse
 
-OBS_MLLM_EMBEDDING = "observation.mllm_embedding"
 ACTION_IS_PAD = "action_is_pad"
 
 
@@ -89,6 +91,9 @@ class OCIPolicy(PreTrainedPolicy):
             FeatureReuse(config.mllm_embedding_dim, dim, config.attention_rates, config.dropout)
             if config.use_feature_reuse
             else None
+        )
+        self.box_tokens = (
+            BoxTokens(1 + config.max_grounded_objects, dim, config.box_token_frequencies) if config.box_tokens else None
         )
         n_tokens_in = config.n_readout_tokens + int(config.use_feature_reuse) + int(self.state_dim > 0)
         self.action_dim = config.action_feature.shape[0]
@@ -204,6 +209,10 @@ class OCIPolicy(PreTrainedPolicy):
                     f"'{OBS_STATE}' has {batch[OBS_STATE].shape[-1]} values per step, the policy was built "
                     f"for {self.state_dim}"
                 )
+        if self.box_tokens is not None and OBS_GROUNDED_BOXES not in batch:
+            raise ValueError(
+                f"box_tokens=true needs '{OBS_GROUNDED_BOXES}' in the batch (the preprocessor's MLLM step adds it)"
+            )
         if self.feature_reuse is not None:
             if OBS_MLLM_EMBEDDING not in batch:
                 raise ValueError(
@@ -240,6 +249,10 @@ class OCIPolicy(PreTrainedPolicy):
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
             parts.append(state_token)
             valid.append(always[:, :1])
+        if self.box_tokens is not None:
+            boxes, boxes_valid = self.box_tokens(batch[OBS_GROUNDED_BOXES].to(image_tokens.dtype))
+            parts.append(boxes)
+            valid.append(boxes_valid)
         return torch.cat(parts, dim=1), torch.cat(valid, dim=1), state_token
 
     def _trim_text_padding(self, token_ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:

@@ -30,12 +30,13 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES
 from transformers import AutoTokenizer
 
 from lerobot_oci.annotations import AnnotationStore, ask_backend, ensure_annotations
+from lerobot_oci.box_tokens import boxes_tensor
 from lerobot_oci.configuration_oci import OCIConfig
+from lerobot_oci.constants import OBS_GROUNDED_BOXES, OBS_MLLM_EMBEDDING
 from lerobot_oci.encoders import resolve_text_encoder
 from lerobot_oci.episodes import current_rollout
 from lerobot_oci.instruction import AugmentedInstruction
 from lerobot_oci.mllm import MLLMConfig, make_backend
-from lerobot_oci.modeling_oci import OBS_MLLM_EMBEDDING
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +63,8 @@ class InstructionAugmentationStep(ProcessorStep):
     use_relative_position: bool = True
     task_key: str = "task"
     annotations_root: str | None = None
+    box_slots: int = 0
+    """With box tokens (`box_tokens=true`), the boxes also go into the batch as numbers, in this many slots."""
     calls: int = field(default=0, init=False)
     episodes: int = field(default=0, init=False)
     fallbacks: int = field(default=0, init=False)
@@ -87,6 +90,8 @@ class InstructionAugmentationStep(ProcessorStep):
         complementary[self.task_key] = [
             a.to_text(self.use_absolute_position, self.use_relative_position) for a in augmented
         ]
+        if self.box_slots:
+            observation[OBS_GROUNDED_BOXES] = torch.stack([boxes_tensor(a, self.box_slots - 1) for a in augmented])
         width = self._backend.embedding_dim
         if width is not None:
             observation[OBS_MLLM_EMBEDDING] = torch.stack(
@@ -186,6 +191,7 @@ class InstructionAugmentationStep(ProcessorStep):
             "use_relative_position": self.use_relative_position,
             "task_key": self.task_key,
             "annotations_root": self.annotations_root,
+            "box_slots": self.box_slots,
         }
 
     def transform_features(
@@ -246,6 +252,7 @@ def make_oci_pre_post_processors(
             annotations_root=annotations_root,
             use_absolute_position=config.use_absolute_position,
             use_relative_position=config.use_relative_position,
+            box_slots=1 + config.max_grounded_objects if config.box_tokens else 0,
         ),
         OCITokenizerStep(
             tokenizer_name=config.text_encoder,

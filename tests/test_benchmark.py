@@ -13,7 +13,7 @@ from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes
 from lerobot_oci.benchmark.command import _models, check_budget
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan
-from lerobot_oci.benchmark.sensitivity import shift_boxes
+from lerobot_oci.benchmark.sensitivity import box_offset, shift_boxes
 
 TINY_POLICY = (
     "--policy.image_encoder=resnet18",
@@ -75,7 +75,7 @@ def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_mov
     every = {(column, seed) for column in columns for seed in (0, 1, 2)}
     assert by_row.pop("plain") == every and by_row.pop("oci[tiny]") == every
     moved_25 = {("moved/25", seed) for seed in (0, 1, 2)}
-    ablations = ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]")
+    ablations = ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]", "oci_box_tokens[tiny]")
     assert by_row == dict.fromkeys(ablations, moved_25)
     assert len(budget.tasks) * budget.eval_episodes * len(budget.seeds) >= 300, "episodes per row and column"
     assert {c.seed for c in cells[: len(cells) // 3]} == {0}, "a run cut short has whole seeds"
@@ -153,11 +153,12 @@ def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():
         "[0.445, 0.406, 0.734, 0.996]."
     )
     # x: +0.03 keeps both boxes inside; y: +0.03 would push the arm's bottom past 1, so both go up by 0.03.
-    assert shift_boxes(text, 0.03) == (
+    assert box_offset(text, 0.03) == (0.03, -0.03)
+    assert shift_boxes(text, box_offset(text, 0.03)) == (
         "Open the microwave [0.030, 0.368, 0.272, 0.654]. The microwave is on the left of the robotic arm "
         "[0.475, 0.376, 0.764, 0.966]."
     )
-    assert shift_boxes("open the microwave", 0.03) == "open the microwave"
+    assert shift_boxes("open the microwave", (0.03, 0.03)) == "open the microwave"
 
 
 @pytest.mark.slow

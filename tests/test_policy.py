@@ -16,7 +16,7 @@ from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
-from lerobot_oci.modeling_oci import OBS_MLLM_EMBEDDING
+from lerobot_oci.constants import OBS_MLLM_EMBEDDING
 
 STATS = {
     "observation.state": {"mean": torch.full((9,), 0.5), "std": torch.full((9,), 2.0)},

@@ -98,11 +98,17 @@ BUDGETS = {
         layouts=("fixed", "moved"),
         demos=(10, 25),
         seeds=(0, 1, 2),
-        variants=("plain", "oci", "oci_no_abs", "oci_no_rel", "oci_no_fr"),
+        variants=("plain", "oci", "oci_no_abs", "oci_no_rel", "oci_no_fr", "oci_box_tokens"),
         backends=("tiny", "sim"),
         only=tuple(
             (row, ("moved/25",))
-            for row in ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]")
+            for row in (
+                "oci_no_abs[tiny]",
+                "oci_no_rel[tiny]",
+                "oci_no_fr[tiny]",
+                "oci_no_fr[sim]",
+                "oci_box_tokens[tiny]",
+            )
         ),
         epochs=STANDARD_EPOCHS,
         batch_size=64,
@@ -127,6 +133,7 @@ BUDGETS = {
             "oci_chunks",
             "oci_shift",
             "oci_last_stage",
+            "oci_box_tokens",
         ),
         backends=("tiny", "sim"),
         steps=20000,

@@ -19,23 +19,26 @@ from lerobot.processor import TokenizerProcessorStep
 from lerobot.processor.converters import create_transition
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
+from lerobot_oci.constants import OBS_GROUNDED_BOXES
 from lerobot_oci.instruction import format_box, parse_box
 
 _BOX = re.compile(r"\[[^\[\]]*\]")
 
 
-def shift_boxes(text: str, shift: float) -> str:
-    """The text with every box in it (the robot's included, so the directions stay true) moved by `shift`
-    in x and in y, each axis towards whichever side keeps all of them inside the image."""
+def box_offset(text: str, shift: float) -> tuple[float, float]:
+    """The (dx, dy) that moves every box in the text by `shift` in x and in y, each axis towards whichever
+    side keeps all of them inside the image (0 on an axis where neither does)."""
     boxes = [parse_box(match[0]) for match in _BOX.finditer(text)]
-    if not boxes:
-        return text
     offsets = []
     for low, high in ((0, 2), (1, 3)):
         fits = [d for d in (shift, -shift) if all(b[low] + d >= 0 and b[high] + d <= 1 for b in boxes)]
         offsets.append(fits[0] if fits else 0.0)
-    dx, dy = offsets
-    return _BOX.sub(lambda m: format_box(_moved(parse_box(m[0]), dx, dy)), text)
+    return offsets[0], offsets[1]
+
+
+def shift_boxes(text: str, offset: tuple[float, float]) -> str:
+    """The text with every box in it (the robot's included, so the directions stay true) moved by `offset`."""
+    return _BOX.sub(lambda m: format_box(_moved(parse_box(m[0]), *offset)), text)
 
 
 def _moved(box, dx: float, dy: float):
@@ -62,7 +65,8 @@ def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, see
 
     picked = np.random.default_rng(seed).choice(len(dataset), size=min(frames, len(dataset)), replace=False)
     batch = preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
-    shifted_text = [shift_boxes(text, shift) for text in batch["task"]]
+    offsets = [box_offset(text, shift) for text in batch["task"]]
+    shifted_text = [shift_boxes(text, offset) for text, offset in zip(batch["task"], offsets, strict=True)]
     tokens = tokenizer(create_transition(observation={}, complementary_data={"task": shifted_text}))
     tokens = tokens[TransitionKey.OBSERVATION]
     shifted = {
@@ -70,6 +74,11 @@ def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, see
         OBS_LANGUAGE_TOKENS: tokens[OBS_LANGUAGE_TOKENS],
         OBS_LANGUAGE_ATTENTION_MASK: tokens[OBS_LANGUAGE_ATTENTION_MASK],
     }
+    if OBS_GROUNDED_BOXES in batch:  # box tokens: the same boxes as numbers move with the text
+        moved = batch[OBS_GROUNDED_BOXES].clone()
+        delta = torch.tensor([[dx, dy, dx, dy] for dx, dy in offsets], dtype=moved.dtype).unsqueeze(1)
+        moved[..., 1:] += delta * moved[..., :1]  # valid slots only
+        shifted[OBS_GROUNDED_BOXES] = moved
     policy.reset()
     actions = policy.predict_action_chunk(batch)[:, 0]
     policy.reset()

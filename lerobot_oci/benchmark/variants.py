@@ -77,6 +77,14 @@ VARIANTS: dict[str, Variant] = {
             "oci_shift", "OCI + random shift (DrQ)", "beyond", ("--policy.random_shift=4",), caches_trunk=False, **_OCI
         ),
         Variant(
+            "oci_box_tokens",
+            "OCI + boxes as Fourier-encoded tokens",
+            "beyond",
+            ("--policy.box_tokens=true",),
+            notes="the same boxes also reach the policy as numbers, one token per box, beside the text",
+            **_OCI,
+        ),
+        Variant(
             "oci_last_stage",
             "OCI + fine-tuned last trunk stage",
             "beyond",
