@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import random
-import time
 from pathlib import Path
 
 import pytest
@@ -178,18 +177,23 @@ def kitchen_demos(tmp_path_factory) -> Path:
     return root
 
 
-def memorise(model: torch.nn.Module, inputs: dict, lr: float, seconds: float = 60.0) -> float:
-    """Train every parameter of a tiny model on one batch until its loss is below 0.05 (or time runs out);
-    the last loss. Proves a backend's training inputs and its generation agree."""
+MEMORISE_STEPS = 500
+"""`memorise`'s bound: the tiny backends here fit their sample in 87 (LLaVA) to 129 (Qwen2.5-VL) steps."""
+
+
+def memorise(model: torch.nn.Module, inputs: dict, lr: float, max_steps: int = MEMORISE_STEPS) -> float:
+    """Train every parameter of a tiny model on one batch until its loss is below 0.05 (or `max_steps` optimizer
+    steps are spent, whatever the machine's speed); the last loss. Proves a backend's training inputs and its
+    generation agree."""
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr)
-    start, loss = time.monotonic(), float("inf")
-    while loss > 0.05 and time.monotonic() - start < seconds:
+    loss, steps = float("inf"), 0
+    while loss > 0.05 and steps < max_steps:
         step_loss = model(**inputs).loss
         optimizer.zero_grad()
         step_loss.backward()
         optimizer.step()
-        loss = step_loss.item()
+        loss, steps = step_loss.item(), steps + 1
     model.eval()
     return loss
 

@@ -9,7 +9,7 @@ import numpy as np
 import peft
 import pytest
 import torch
-from conftest import memorise
+from conftest import MEMORISE_STEPS, memorise
 from transformers import LlavaForConditionalGeneration
 from transformers.models.llava.modeling_llava import LlavaMultiModalProjector
 
@@ -145,7 +145,7 @@ def test_fine_tuned_llava_augments_end_to_end_and_offloads(tiny_llava, tmp_path,
     answer_tokens = (inputs["labels"] != -100).sum().item()
     assert inputs["labels"][0, -1] == trainer.processor.tokenizer.eos_token_id, "the answer ends with EOS"
     loss = memorise(model, inputs, lr=2e-3)
-    assert loss < 0.05, f"the tiny LLaVA did not fit one sample in 60 s (loss {loss:.3f})"
+    assert loss < 0.05, f"the tiny LLaVA did not fit one sample in {MEMORISE_STEPS} steps (loss {loss:.3f})"
     model.save_pretrained(tmp_path)
     trainer.processor.save_pretrained(tmp_path)
 

@@ -178,7 +178,11 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     for cell in result["cells"]:
         assert set(cell["per_task"]) == {"light_switch", "bottom_burner"}
         assert cell["n_episodes"] == 2 and cell["final_loss"] is not None
-        assert cell["success_rate"] == 0.0, "three steps cannot finish a Kitchen task"
+        for task in cell["per_task"].values():  # eval_episodes=1: one boolean success per task, its rate its mean
+            assert len(task["successes"]) == 1 and all(isinstance(s, bool) for s in task["successes"]), task
+            assert task["success_rate"] == sum(task["successes"]) / len(task["successes"])
+        episodes = [s for task in cell["per_task"].values() for s in task["successes"]]
+        assert cell["success_rate"] == sum(episodes) / 2, "the cell's rate pools both tasks' episodes"
         assert cell["steps"] == 2 and cell["code"]["commit"] and "dirty" in cell["code"]
         if cell["cell"]["variant"] == "plain":
             assert cell["positions"] is None, "a plain instruction has no boxes to move"

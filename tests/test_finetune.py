@@ -4,6 +4,7 @@ and nothing else; LoRA is merged so the saved folder loads through the backend's
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -55,7 +56,8 @@ def test_projector_tuning_trains_the_alignment_layers_only(backend, tuning_data,
     assert changed and all(alignment in k for k in changed), sorted(changed)[:5]
     report = json.loads((out / REPORT_FILE).read_text())
     assert report["samples"] == len(load_tuning_samples(tuning_data, ("referring",))) and report["backend"] == backend
-    assert all(loss == loss for loss in report["losses"]), "finite losses"
+    assert len(report["losses"]) == report["samples"], "one loss per sample in the one default epoch"
+    assert all(math.isfinite(loss) for loss in report["losses"]), "finite losses (no NaN, no infinity)"
 
 
 def test_lora_is_merged_into_a_plain_language_model(tiny_qwen, tuning_data, tmp_path):

@@ -91,7 +91,12 @@ def test_stock_lerobot_eval_runs_a_trained_oci_checkpoint_on_kitchen(kitchen_dem
     info = json.loads((evaluation / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 2
-    assert overall["pc_success"] == 0.0, "four steps cannot turn the light switch on"
+    # One task group (the env type, no split_tasks) with one boolean success per episode, and the overall rate
+    # is their mean in percent.
+    assert [entry["task_group"] for entry in info["per_task"]] == ["kitchen"]
+    successes = info["per_task"][0]["metrics"]["successes"]
+    assert len(successes) == 2 and all(isinstance(s, bool) for s in successes), successes
+    assert overall["pc_success"] == pytest.approx(100.0 * sum(successes) / 2)
 
 
 @pytest.mark.slow

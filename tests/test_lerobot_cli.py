@@ -13,6 +13,7 @@ from conftest import make_lerobot_dataset, tiny_train_args
 from lerobot.configs import PreTrainedConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from safetensors.torch import load_file
 
 BIN = Path(sys.executable).parent
 
@@ -72,10 +73,17 @@ def test_lerobot_train_then_reload_gives_the_same_actions(tmp_path, tiny_t5):
     frames = torch.utils.data.default_collate([dataset[i] for i in (0, 7, 13)])
     frames.pop("action")
     policy.reset()
-    before = postprocessor(policy.select_action(preprocessor(dict(frames))))
+    normalised = policy.select_action(preprocessor(dict(frames)))
+    before = postprocessor(normalised.clone())
     assert torch.isfinite(before).all()
-    # The checkpoint's action stats (not identity) are applied by the postprocessor.
-    assert not torch.allclose(before, policy.select_action(preprocessor(dict(frames))))
+    # The postprocessor maps this same step's normalised action through the checkpoint's saved action stats
+    # (MEAN_STD: action = normalised * std + mean), read from the postprocessor's own state file.
+    assert config.normalization_mapping["ACTION"].value == "MEAN_STD"
+    (stats_file,) = checkpoint.glob("policy_postprocessor_step_*_unnormalizer_processor.safetensors")
+    stats = load_file(stats_file)
+    mean, std = stats["action.mean"], stats["action.std"]
+    assert mean.shape == std.shape == (9,) and not torch.allclose(std, torch.ones(9)), "stats are not identity"
+    torch.testing.assert_close(before, normalised * std + mean)
 
     resaved = tmp_path / "resaved"
     policy.save_pretrained(resaved)

@@ -228,7 +228,11 @@ def test_backends_that_look_at_the_frame_get_each_samples_images(tiny_t5, monkey
     monkeypatch.setitem(BACKENDS, "recording", Recording)
     _, preprocessor, _ = _policy(tiny_t5, augment_instruction=True, mllm=MLLMConfig(backend="recording"))
     batch = raw_batch()
+    pixels = torch.randint(
+        0, 256, batch[CAMERAS[1]].shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    batch[CAMERAS[1]] = pixels.float() / 255  # what a dataset hands over for these camera pixels
     preprocessor(dict(batch))
     assert [sorted(images) for images in seen] == [["left", "right"], ["left", "right"]]
-    expected = (batch[CAMERAS[1]][1].permute(1, 2, 0) * 255).round().byte().numpy()
+    expected = pixels[1].permute(1, 2, 0).numpy()  # the second sample's own pixels, height x width x channel
     assert seen[1]["right"].dtype.name == "uint8" and (seen[1]["right"] == expected).all()

@@ -9,7 +9,7 @@ import pytest
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.state import ENV_STATE_DIM, KitchenSceneState
 from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import AugmentedInstruction, relative_direction
+from lerobot_oci.instruction import AugmentedInstruction
 from lerobot_oci.mllm import MLLMConfig, make_backend
 
 
@@ -39,6 +39,34 @@ def test_a_foreign_environment_state_is_refused(vector):
         KitchenSceneState.from_vector(vector)
 
 
+# The direction of each task's object seen from the robot, worked out by hand from the paper's definition
+# (image coordinates, y down; see `relative_direction`) for the seed-2 scene's boxes [xmin, ymin, xmax, ymax].
+# Every object here overlaps the robot's (large) box on both axes, so its direction is the 45-degree sector of
+# its centre seen from the robot's centre, angle = atan2(robot_cy - cy, cx - robot_cx):
+EXPECTED_DIRECTION = {
+    # knob [0.527, 0.380, 0.569, 0.434], arm [0.508, 0.422, 0.925, 0.763]: dx -0.17, dy +0.19, 132 deg
+    ("bottom_burner", "left"): "upper-left",
+    # knob [0.423, 0.445, 0.466, 0.494], arm [0.230, 0.470, 0.529, 0.897]: dx +0.07, dy +0.21, 73 deg
+    ("bottom_burner", "right"): "top",
+    # cabinet [0.095, 0.087, 0.570, 0.407], arm [0.436, 0.272, 0.925, 0.763]: dx -0.35, dy +0.27, 142 deg
+    ("hinge_cabinet", "left"): "upper-left",
+    # cabinet [0.131, 0.139, 0.535, 0.403], arm [0.190, 0.318, 0.529, 0.897]: dx -0.03, dy +0.34, 95 deg
+    ("hinge_cabinet", "right"): "top",
+    # switch [0.484, 0.384, 0.537, 0.421], arm [0.502, 0.401, 0.925, 0.763]: dx -0.20, dy +0.18, 139 deg
+    ("light_switch", "left"): "upper-left",
+    # switch [0.381, 0.430, 0.403, 0.468], arm [0.231, 0.451, 0.529, 0.897]: dx +0.01, dy +0.23, 87 deg
+    ("light_switch", "right"): "top",
+    # microwave [0.085, 0.463, 0.496, 0.820], arm [0.429, 0.501, 0.925, 0.763]: dx -0.39, dy -0.01, 181 deg
+    ("microwave", "left"): "left",
+    # microwave [0.069, 0.458, 0.400, 0.685], arm [0.208, 0.612, 0.529, 0.897]: dx -0.13, dy +0.18, 126 deg
+    ("microwave", "right"): "upper-left",
+    # cabinet [0.443, 0.051, 0.886, 0.321], arm [0.615, 0.234, 0.958, 0.763]: dx -0.12, dy +0.31, 111 deg
+    ("slide_cabinet", "left"): "top",
+    # cabinet [0.485, 0.158, 0.927, 0.436], arm [0.316, 0.333, 0.550, 0.897]: dx +0.27, dy +0.32, 49 deg
+    ("slide_cabinet", "right"): "upper-right",
+}
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 @pytest.mark.parametrize("camera", ["left", "right"])
 def test_sim_boxes_match_the_env_for_every_task_and_view(env, task, camera):
@@ -51,7 +79,7 @@ def test_sim_boxes_match_the_env_for_every_task_and_view(env, task, camera):
     assert [o.name for o in answer.objects] == [name], "only the task's object is boxed, no distractor"
     np.testing.assert_allclose(answer.objects[0].box, truth[name], atol=1e-9)
     np.testing.assert_allclose(answer.robot_box, truth[ROBOT_NAME], atol=1e-9)
-    assert answer.objects[0].direction == relative_direction(answer.objects[0].box, answer.robot_box)
+    assert answer.objects[0].direction == EXPECTED_DIRECTION[task, camera]
     assert answer.instruction == env.task_description and answer.embedding is None
     parsed = AugmentedInstruction.from_text(answer.to_text())
     assert parsed.instruction == env.task_description, "the user's words are kept"

@@ -154,11 +154,17 @@ def test_training_lowers_the_loss_and_the_saved_model_answers_the_same(trained, 
     assert torch.equal(predict(reloaded, vocab, images, prompts, kinds)[0], first)
     for answer, kind in zip(first.tolist(), kinds, strict=True):  # the grammar keeps each answer its kind's form
         assert vocab.is_loc(answer[0]) == (kind == "referring")
-        if vocab.eos in answer:
-            vocab.decode_answer(answer, kind)
+        assert vocab.eos in answer, f"a {kind} answer is cut before its <eos>: {vocab.describe(answer)}"
+        objects, robot = vocab.decode_answer(answer, kind)  # raises if the answer is not in its kind's form
+        if kind == "referring":
+            assert len(objects) == 1 and robot is None, "a referring answer is one box and nothing else"
+        else:
+            assert objects and robot is not None, "a rewrite names at least one object, then the robot's box"
+    # Over every sample, the saved model scores exactly as the trained one, and every answer parses.
     scores = evaluate_samples(model, vocab, samples)
-    for key in ("rewrite_parse_rate", "rewrite_box_iou", "rewrite_robot_iou", "referring_iou"):
-        assert 0.0 <= scores[key] <= 1.0
+    assert evaluate_samples(reloaded, vocab, samples) == scores
+    assert scores["rewrite_parse_rate"] == scores["referring_parse_rate"] == 1.0
+    assert scores["rewrite_samples"] + scores["referring_samples"] == len(samples)
 
 
 def test_the_saved_model_is_the_average_of_the_weights_not_the_last_step(trained):
