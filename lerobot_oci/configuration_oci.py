@@ -9,7 +9,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.utils.constants import OBS_IMAGES
 
-from lerobot_oci.encoders import EMBEDDED_IMAGE_WEIGHTS, EMBEDDED_TEXT_ENCODER
+from lerobot_oci.constants import EMBEDDED_IMAGE_WEIGHTS, EMBEDDED_TEXT_ENCODER
 from lerobot_oci.mllm.base import MLLMConfig
 
 

@@ -20,8 +20,8 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 from transformers import AutoConfig, AutoModel, T5EncoderModel
 
-EMBEDDED_TEXT_ENCODER = "embedded:all-MiniLM-L6-v2"
-EMBEDDED_IMAGE_WEIGHTS = "embedded"
+from lerobot_oci.constants import EMBEDDED_IMAGE_WEIGHTS, EMBEDDED_TEXT_ENCODER
+
 IMAGE_ENCODERS = ("efficientnet_lite0", "resnet18", "timm:<model name>")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -15,10 +15,8 @@ from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
+from lerobot_oci.envs.kitchen.constants import ARM_JOINTS, KITCHEN_FPS, START_NOISE
 from lerobot_oci.envs.kitchen.tasks import resolve_tasks
-
-KITCHEN_FPS = 12
-ARM_JOINTS = 9
 
 
 @EnvConfig.register_subclass("kitchen")
@@ -37,7 +35,7 @@ class KitchenEnvConfig(EnvConfig):
     camera_views: str = "left,right"
     image_size: int = 128
     layout_noise: float = 0.0
-    start_noise: float = 0.03
+    start_noise: float = START_NOISE
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 

@@ -17,7 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from lerobot_oci.envs.kitchen.cameras import CAMERA_VIEWS, CameraView, resolve_camera_views
-from lerobot_oci.envs.kitchen.config import ARM_JOINTS, KITCHEN_FPS
+from lerobot_oci.envs.kitchen.constants import ARM_JOINTS, KITCHEN_FPS, START_NOISE
 from lerobot_oci.envs.kitchen.kinematics import ArmKinematics, grasp_pose
 from lerobot_oci.envs.kitchen.scene import SceneCamera, make_fast, subtree_geoms
 from lerobot_oci.envs.kitchen.state import ENV_STATE_DIM, KitchenSceneState
@@ -26,7 +26,6 @@ from lerobot_oci.envs.kitchen.tasks import ROBOT_BODIES, ROBOT_NAME, KitchenTask
 KITCHEN_ROOT_BODY = "desk"
 KETTLE_JOINT = "kettle"
 START_BACKOFF = 0.08
-START_NOISE = 0.03
 START_CENTRING = 0.05
 # The hinged door's handle and the opened microwave door are at the edge of the arm's reach: the kitchen moves
 # by up to `layout_noise` towards the robot and to its right, but by at most these (metres) away and to the left.

@@ -14,7 +14,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from lerobot_oci.envs.kitchen.env import ARM_JOINTS, FrankaKitchenEnv
+from lerobot_oci.envs.kitchen.constants import ARM_JOINTS
+from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.kinematics import axis_rotation, grasp_pose
 
 APPROACH_STEP = 0.035
