@@ -42,6 +42,8 @@ class InstructionFormatError(ValueError):
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _BOX = rf"\[\s*{_NUMBER}\s*(?:,\s*{_NUMBER}\s*){{3}}\]"
+BOX_PATTERN = re.compile(_BOX)
+"""A box as the augmented text writes it: four numbers in brackets."""
 _DIRECTION_SENTENCE = re.compile(
     rf"\s*The (?P<name>[^.\[\]]+?) is (?:on|to|at) the (?P<direction>[a-z _-]+?)(?: side)? of the "
     rf"{ROBOT_NAME}(?:\s*(?P<robot>{_BOX}))?\s*\.",

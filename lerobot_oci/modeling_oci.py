@@ -258,19 +258,20 @@ class OCIPolicy(PreTrainedPolicy):
     def _trim_text_padding(self, token_ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Drop the tail of instruction tokens that is padding in every row, as far as that changes nothing.
 
-        The tokenizer pads to `tokenizer_max_length` (96) while Kitchen's augmented instructions hold ~40-60
+        The tokenizer pads to `tokenizer_max_length` (96) while Kitchen's augmented instructions hold ~60-72
         tokens, so most of M would be padding that every attention head still merges and projects. Cutting
         whole runs of lcm(attention_rates) tokens keeps every later token (the state token) on the same run
         boundaries, and keeping at least one all-padding run of the widest rate after the longest row keeps
         each head's depth-wise convolution seeing zeros there, as at full length: the output is the same.
         """
         rates = self.config.attention_rates
+        run = math.lcm(*rates)
         filled = mask.any(0).nonzero()
         longest = int(filled.max()) + 1 if len(filled) else 0
         spare = token_ids.shape[1] - longest - max(rates)
         if spare <= 0:
             return token_ids, mask
-        keep = token_ids.shape[1] - spare // math.lcm(*rates) * math.lcm(*rates)
+        keep = token_ids.shape[1] - spare // run * run
         return token_ids[:, :keep], mask[:, :keep]
 
     def _predict(self, batch: dict[str, Tensor]) -> Tensor:

@@ -50,8 +50,8 @@ def aggregate(records: list[dict]) -> dict:
     sensitivity: dict = defaultdict(lambda: defaultdict(list))
     for record in records:
         cell = record["cell"]
-        row = Cell(**cell).row
-        column = Cell(**cell).column
+        parsed = Cell(**cell)
+        row, column = parsed.row, parsed.column
         if record.get("positions"):
             sensitivity[row][column].append(record["positions"]["box_sensitivity"])
         for task, result in record["per_task"].items():

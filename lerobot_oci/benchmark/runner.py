@@ -74,12 +74,12 @@ def plan(budget: Budget) -> list[Cell]:
     within a seed the columns with more demonstrations first, the moved layout (where positions should pay)
     before the fixed one, so its first cells already pair OCI with plain where it matters most."""
     cells = []
-    for seed in budget.seeds:
-        for variant in resolve_variants(list(budget.variants)):
-            for backend in backends_for(variant, list(budget.backends)):
-                for layout in budget.layouts:
-                    for view in budget.views:
-                        for demos in budget.demos:
+    for variant in resolve_variants(list(budget.variants)):
+        for backend in backends_for(variant, list(budget.backends)):
+            for layout in budget.layouts:
+                for view in budget.views:
+                    for demos in budget.demos:
+                        for seed in budget.seeds:
                             cell = Cell(variant.name, backend, layout, view, demos, seed)
                             if budget.runs_in(cell.row, cell.column):
                                 cells.append(cell)

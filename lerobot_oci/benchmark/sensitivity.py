@@ -9,7 +9,6 @@ says things are; as large as 1 means a box moves the action as much as a differe
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +19,13 @@ from lerobot.processor.converters import create_transition
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_oci.constants import OBS_GROUNDED_BOXES
-from lerobot_oci.instruction import format_box, parse_box
-
-_BOX = re.compile(r"\[[^\[\]]*\]")
+from lerobot_oci.instruction import BOX_PATTERN, format_box, parse_box
 
 
 def box_offset(text: str, shift: float) -> tuple[float, float]:
     """The (dx, dy) that moves every box in the text by `shift` in x and in y, each axis towards whichever
     side keeps all of them inside the image (0 on an axis where neither does)."""
-    boxes = [parse_box(match[0]) for match in _BOX.finditer(text)]
+    boxes = [parse_box(match[0]) for match in BOX_PATTERN.finditer(text)]
     offsets = []
     for low, high in ((0, 2), (1, 3)):
         fits = [d for d in (shift, -shift) if all(b[low] + d >= 0 and b[high] + d <= 1 for b in boxes)]
@@ -38,7 +35,7 @@ def box_offset(text: str, shift: float) -> tuple[float, float]:
 
 def shift_boxes(text: str, offset: tuple[float, float]) -> str:
     """The text with every box in it (the robot's included, so the directions stay true) moved by `offset`."""
-    return _BOX.sub(lambda m: format_box(_moved(parse_box(m[0]), *offset)), text)
+    return BOX_PATTERN.sub(lambda m: format_box(_moved(parse_box(m[0]), *offset)), text)
 
 
 def _moved(box, dx: float, dy: float):
@@ -75,16 +72,16 @@ def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, see
         OBS_LANGUAGE_ATTENTION_MASK: tokens[OBS_LANGUAGE_ATTENTION_MASK],
     }
     if OBS_GROUNDED_BOXES in batch:  # box tokens: the same boxes as numbers move with the text
-        moved = batch[OBS_GROUNDED_BOXES].clone()
-        delta = torch.tensor([[dx, dy, dx, dy] for dx, dy in offsets], dtype=moved.dtype).unsqueeze(1)
-        moved[..., 1:] += delta * moved[..., :1]  # valid slots only
-        shifted[OBS_GROUNDED_BOXES] = moved
+        slots = batch[OBS_GROUNDED_BOXES].clone()
+        delta = torch.tensor([[dx, dy, dx, dy] for dx, dy in offsets], dtype=slots.dtype).unsqueeze(1)
+        slots[..., 1:] += delta * slots[..., :1]  # valid slots only
+        shifted[OBS_GROUNDED_BOXES] = slots
     policy.reset()
     actions = policy.predict_action_chunk(batch)[:, 0]
     policy.reset()
-    moved = policy.predict_action_chunk(shifted)[:, 0]
+    moved_actions = policy.predict_action_chunk(shifted)[:, 0]
     spread = (actions - actions.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
-    change = (moved - actions).norm(dim=-1).mean()
+    change = (moved_actions - actions).norm(dim=-1).mean()
     return {
         "box_sensitivity": float(change / spread),
         "shift": shift,
