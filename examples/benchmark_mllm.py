@@ -21,6 +21,7 @@ import logging
 import multiprocessing
 import os
 import statistics
+import sys
 import tempfile
 import time
 from dataclasses import asdict
@@ -32,8 +33,11 @@ from lerobot.processor import create_transition
 
 from lerobot_oci.episodes import start_rollout
 from lerobot_oci.mllm import MLLMConfig
-from lerobot_oci.mllm.random_llava import save_random_llava
 from lerobot_oci.processor_oci import InstructionAugmentationStep
+
+# The random-weight LLaVA builder is a test fixture, kept with the tests and never shipped in the package.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from random_llava import save_random_llava
 
 INSTRUCTION = "open the microwave door"
 

@@ -33,14 +33,13 @@ from lerobot.datasets import LeRobotDataset
 from safetensors.numpy import load_file, save_file
 from tqdm import tqdm
 
+from lerobot_oci.envs.kitchen.state import read_first_environment_states
 from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError
 from lerobot_oci.mllm import MLLMBackend, MLLMConfig, make_backend, weights_identity
 
 logger = logging.getLogger(__name__)
 
 ANNOTATIONS_DIR = "meta/oci_annotations"
-FIRST_ENVIRONMENT_STATES_FILE = "meta/first_environment_states.json"
-"""Optional side file of a dataset: each episode's first-frame `environment_state` (what `sim` reads)."""
 INFO_FILE = "info.json"
 RECORDS_FILE = "annotations.jsonl"
 EMBEDDINGS_FILE = "embeddings.safetensors"
@@ -58,18 +57,6 @@ def annotations_dir(root: str | Path, config: MLLMConfig) -> Path:
 def redo_command(root: str | Path, config: MLLMConfig) -> str:
     flags = " ".join(f"--mllm.{k}={v}" for k, v in config.fingerprint().items() if v is not None)
     return f"lerobot-oci annotate --dataset.root={root} {flags} --overwrite=true"
-
-
-def write_first_environment_states(root: str | Path, states: dict[int, list[float]]) -> None:
-    (Path(root) / FIRST_ENVIRONMENT_STATES_FILE).write_text(json.dumps({str(k): v for k, v in states.items()}))
-
-
-def read_first_environment_states(root: str | Path) -> dict[int, np.ndarray]:
-    """The side file's states by episode index; empty when the dataset has none (only `sim` needs them)."""
-    path = Path(root) / FIRST_ENVIRONMENT_STATES_FILE
-    if not path.exists():
-        return {}
-    return {int(k): np.asarray(v, dtype=np.float64) for k, v in json.loads(path.read_text()).items()}
 
 
 class AnnotationStore:

@@ -11,8 +11,8 @@ from types import ModuleType
 def _commands() -> dict[str, tuple[str, ModuleType]]:
     from lerobot_oci import annotations, show
     from lerobot_oci.benchmark import command as benchmark
-    from lerobot_oci.data import real_franka, record_kitchen, tuning
-    from lerobot_oci.mllm import finetune
+    from lerobot_oci.data import real_franka, record_kitchen
+    from lerobot_oci.mllm import finetune, tuning_data
     from lerobot_oci.mllm.tiny import command as train_mllm
 
     return {
@@ -20,7 +20,7 @@ def _commands() -> dict[str, tuple[str, ModuleType]]:
         "record-kitchen": ("record scripted-expert Kitchen demonstrations as a LeRobot dataset", record_kitchen),
         "convert-real-franka": ("convert raw real-Franka recordings into a LeRobot dataset", real_franka),
         "show": ("draw an episode's first frame with its grounded boxes and augmented instruction", show),
-        "make-tuning-data": ("render Kitchen scenes into the MLLM's referring and rewrite tuning sets", tuning),
+        "make-tuning-data": ("render Kitchen scenes into the MLLM's referring and rewrite tuning sets", tuning_data),
         "finetune-mllm": ("fine-tune a transformers MLLM backend on the tuning sets (projector or LoRA)", finetune),
         "train-mllm": ("train the embedded tiny MLLM from scratch on Kitchen scenes (data, stages, card)", train_mllm),
         "benchmark": ("the paper's Kitchen experiments: train and evaluate every cell, then the report", benchmark),

@@ -296,8 +296,12 @@ class TextEncoder(nn.Module):
         self._cache.clear()
 
     @torch.no_grad()
-    def _language_features(self, token_ids: Tensor, attention_mask: Tensor) -> Tensor:
+    def language_features(self, token_ids: Tensor, attention_mask: Tensor) -> Tensor:
+        """(B, L) token ids and mask -> (B, L, hidden) final states of the frozen language model, before the
+        projection; each distinct row runs once and is cached."""
         keys = [row.tobytes() for row in token_ids.cpu().numpy()]
+        # One row per text not cached yet, the first row where it occurs: walking the rows backwards, a repeated
+        # text's earliest index is the one written last into the dict.
         unique = list({key: i for i, key in reversed(list(enumerate(keys))) if key not in self._cache}.values())
         if unique:
             if len(self._cache) + len(unique) > self.max_cache_entries:
@@ -310,4 +314,4 @@ class TextEncoder(nn.Module):
 
     def forward(self, token_ids: Tensor, attention_mask: Tensor) -> Tensor:
         """(B, L) token ids and mask -> (B, L, dim) projected token features."""
-        return self.proj(self._language_features(token_ids, attention_mask))
+        return self.proj(self.language_features(token_ids, attention_mask))

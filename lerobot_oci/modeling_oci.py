@@ -24,7 +24,10 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
-from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
+from lerobot.policies.pretrained import (  # private in LeRobot: pinned by tests/test_policy.py's card test
+    PreTrainedPolicy,
+    _build_card_context,
+)
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
@@ -248,7 +251,7 @@ class OCIPolicy(PreTrainedPolicy):
         if self.state_proj is not None:
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
             parts.append(state_token)
-            valid.append(always[:, :1])
+            valid.append(always[:, :1])  # the state token: one more position that is never padding
         if self.box_tokens is not None:
             boxes, boxes_valid = self.box_tokens(batch[OBS_GROUNDED_BOXES].to(image_tokens.dtype))
             parts.append(boxes)

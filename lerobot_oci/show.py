@@ -25,8 +25,8 @@ from lerobot_oci.annotations import (
     ask_backend,
     first_frame,
     open_dataset,
-    read_first_environment_states,
 )
+from lerobot_oci.envs.kitchen.state import read_first_environment_states
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
 from lerobot_oci.mllm import MLLMConfig, make_backend
 

@@ -23,7 +23,8 @@ from lerobot_oci.annotations import (
 )
 from lerobot_oci.cli import main as cli_main
 from lerobot_oci.data.record_kitchen import RECORDING_FILE
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.instruction import ROBOT_NAME
 from lerobot_oci.mllm import MLLMConfig, weights_identity
 from lerobot_oci.mllm.sim import SimulatorBackend
 from lerobot_oci.mllm.tiny.backend import EMBEDDED_CHECKPOINT, resolve_checkpoint

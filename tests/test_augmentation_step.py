@@ -87,7 +87,7 @@ class _Unparseable(SimulatorBackend):
 
 def test_an_unusable_answer_falls_back_to_the_plain_instruction_and_is_counted(frames, caplog, monkeypatch):
     firsts, _, tasks = frames
-    monkeypatch.setitem(BACKENDS, "unparseable", _Unparseable)
+    monkeypatch.setitem(BACKENDS, "unparseable", lambda: _Unparseable)
     step = InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="unparseable")))
     start_rollout()
     with caplog.at_level(logging.WARNING, logger="lerobot_oci.processor_oci"):
@@ -108,14 +108,19 @@ def test_a_misconfigured_backend_fails_loudly_rather_than_falling_back(frames):
         InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="sim")))(transition)
 
 
-def test_offload_frees_the_backend_after_the_first_frame_and_reloads_next_episode(frames):
+def test_offload_frees_the_backend_after_the_first_frame_and_reloads_next_episode(frames, monkeypatch):
     firsts, _, tasks = frames
+    offloads = []  # the sim backend's weights are its own copy of the simulator: offloading closes it
+    close = FrankaKitchenEnv.close
+    monkeypatch.setattr(FrankaKitchenEnv, "close", lambda self: (offloads.append(1), close(self)))
     step = InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="sim", offload_after_episode_start=True)))
     start_rollout()
     first = _texts(step(_transition(firsts, tasks)))
-    assert step._backend._env is None
+    assert len(offloads) == 1, "the weights are freed once the episode's first frames are augmented"
+    step(_transition(firsts, tasks))  # a later frame of the same episode asks nothing and frees nothing
+    assert len(offloads) == 1
     start_rollout()
-    assert _texts(step(_transition(firsts, tasks))) == first and step.calls == 4
+    assert _texts(step(_transition(firsts, tasks))) == first and step.calls == 4 and len(offloads) == 2
 
 
 def test_training_batches_need_annotations_and_never_call_the_backend(frames):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from random_llava import make_llava_tokenizer
 from transformers import (
     Blip2Config,
     Blip2ForConditionalGeneration,
@@ -18,7 +19,6 @@ from transformers import (
 
 from lerobot_oci.mllm import MLLMConfig, make_backend
 from lerobot_oci.mllm.blip2 import blip2_question
-from lerobot_oci.mllm.random_llava import make_llava_tokenizer
 from lerobot_oci.mllm.tuning import TuningSample
 
 QUERY_TOKENS = 4

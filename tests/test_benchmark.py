@@ -3,14 +3,14 @@
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import replace
 
 import pytest
 
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
-from lerobot_oci.benchmark.command import _models, check_budget
+from lerobot_oci.benchmark.command import check_budget
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan
 from lerobot_oci.benchmark.sensitivity import box_offset, shift_boxes
@@ -45,7 +45,7 @@ def _budget(**changes) -> Budget:
         train_flags=TINY_POLICY,
         eval_flags=("--env.episode_length=3",),
     )
-    return base.with_overrides(**changes)
+    return replace(base, **changes)
 
 
 def test_the_grid_pairs_each_variant_with_the_backends_it_can_use():
@@ -212,12 +212,15 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in records.iterdir()} == before, "finished cells are skipped"
 
 
-def test_the_command_refuses_bad_shards_and_model_pairs(tmp_path):
-    from lerobot_oci.cli import main
+def test_the_command_refuses_bad_shards_and_model_pairs(tmp_path, capsys):
+    from lerobot_oci.cli import build_parser, main
 
     with pytest.raises(SystemExit) as error:
         main(["benchmark", "--out", str(tmp_path), "--shard", "2/2"])
     assert error.value.code == 2
-    with pytest.raises(argparse.ArgumentTypeError, match="backend=model"):
-        _models(["blip2"])
-    assert _models(["blip2=Salesforce/blip2-opt-2.7b"]) == {"blip2": "Salesforce/blip2-opt-2.7b"}
+    with pytest.raises(SystemExit) as error:
+        main(["benchmark", "--out", str(tmp_path), "--mllm-model", "blip2"])
+    assert error.value.code == 2 and "backend=model" in capsys.readouterr().err
+    parser, _ = build_parser()
+    args = parser.parse_args(["benchmark", "--out", str(tmp_path), "--mllm-model", "blip2=Salesforce/blip2-opt-2.7b"])
+    assert dict(args.mllm_model) == {"blip2": "Salesforce/blip2-opt-2.7b"}

@@ -87,7 +87,7 @@ def test_embedded_text_encoder_separates_unrelated_sentences():
     tokenizer = AutoTokenizer.from_pretrained(resolve_text_encoder(EMBEDDED_TEXT_ENCODER))
     sentences = ["open the microwave door", "pull the microwave open", "the stock market fell sharply today"]
     tokens = tokenizer(sentences, padding=True, return_tensors="pt")
-    hidden = encoder._language_features(tokens["input_ids"], tokens["attention_mask"])
+    hidden = encoder.language_features(tokens["input_ids"], tokens["attention_mask"])
     mask = tokens["attention_mask"].unsqueeze(-1)
     pooled = F.normalize((hidden * mask).sum(1) / mask.sum(1), dim=-1)
     similar, unrelated = pooled[0] @ pooled[1], pooled[0] @ pooled[2]

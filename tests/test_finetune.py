@@ -8,14 +8,14 @@ import math
 
 import pytest
 import torch
-from test_backend_florence2 import save_tiny_florence2
-from test_backend_llava import save_tiny_llava
-from test_backend_qwen2_5_vl import save_tiny_qwen
+from tiny_florence2 import save_tiny_florence2
+from tiny_llava import save_tiny_llava
+from tiny_qwen2_5_vl import save_tiny_qwen
 
 from lerobot_oci.cli import main as cli_main
-from lerobot_oci.data.tuning import load_tuning_samples, make_tuning_data
 from lerobot_oci.mllm import MLLMConfig, make_backend
 from lerobot_oci.mllm.finetune import REPORT_FILE, FinetuneSettings, finetune
+from lerobot_oci.mllm.tuning_data import load_tuning_samples, make_tuning_data
 
 
 @pytest.fixture(scope="module")

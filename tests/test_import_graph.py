@@ -1,9 +1,13 @@
-"""The package's import graph: no cycle between modules of lerobot_oci, lazy (in-function) imports included,
-and the env's LeRobot registration imports the simulator, never the other way round."""
+"""The package's import graph: no cycle between modules of lerobot_oci, nor between its sub-packages, lazy
+(in-function) imports included; the env's LeRobot registration imports the simulator, never the other way round;
+and loading the `tiny` backend, as a rollout does, imports neither its trainer nor the simulator."""
 
 from __future__ import annotations
 
 import ast
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "lerobot_oci"
@@ -77,3 +81,49 @@ def test_the_simulator_does_not_import_its_lerobot_registration():
     graph = import_graph()
     assert "lerobot_oci.envs.kitchen.env" in graph["lerobot_oci.envs.kitchen.config"]
     assert "lerobot_oci.envs.kitchen.config" not in graph["lerobot_oci.envs.kitchen.env"]
+
+
+def _unit(module: str) -> str:
+    """The sub-package (or top-level module) a module belongs to: lerobot_oci.mllm.tiny.model -> lerobot_oci.mllm."""
+    return ".".join(module.split(".")[:2])
+
+
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The module graph folded onto sub-packages; the root package is left out (it registers everything)."""
+    folded: dict[str, set[str]] = {}
+    for module, targets in graph.items():
+        if module == "lerobot_oci":
+            continue
+        folded.setdefault(_unit(module), set()).update(
+            _unit(t) for t in targets if _unit(t) not in (_unit(module), "lerobot_oci")
+        )
+    return folded
+
+
+def test_no_sub_package_of_lerobot_oci_imports_itself_through_others():
+    graph = package_graph(_parents_excluded(import_graph()))
+    assert "lerobot_oci.data" in graph["lerobot_oci.benchmark"], "the graph was folded"
+    assert find_cycle(package_graph({"lerobot_oci.a.x": {"lerobot_oci.b.y"}, "lerobot_oci.b.y": {"lerobot_oci.a.z"}}))
+    assert find_cycle(graph) is None
+
+
+ROLLOUT_MUST_NOT_IMPORT = (
+    "lerobot_oci.mllm.tiny.training",
+    "lerobot_oci.mllm.tuning_data",
+    "lerobot_oci.data",
+    "lerobot_oci.envs.kitchen.env",
+    "mujoco",
+)
+
+
+def test_loading_the_tiny_backend_imports_neither_its_trainer_nor_the_simulator():
+    """What a rollout imports, measured in a fresh interpreter (the package's own registrations included)."""
+    probe = (
+        "import json, sys; from lerobot_oci.mllm.tiny.backend import TinyBackend; "
+        f"print(json.dumps([m for m in {ROLLOUT_MUST_NOT_IMPORT!r} if m in sys.modules])); "
+        "print('lerobot_oci.envs.kitchen.config' in sys.modules)"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    imported, registered = result.stdout.strip().splitlines()[-2:]
+    assert json.loads(imported) == []
+    assert registered == "True", "the package still registers the kitchen env"

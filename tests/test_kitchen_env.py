@@ -11,8 +11,8 @@ from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.expert import ScriptedExpert, rollout
 from lerobot_oci.envs.kitchen.scene import SceneCamera
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import box_iou
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.instruction import ROBOT_NAME, box_iou
 
 
 @pytest.fixture(scope="module")

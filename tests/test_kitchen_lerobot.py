@@ -14,11 +14,11 @@ from conftest import KITCHEN_DEMO_TASKS as TASK_NAMES
 from conftest import tiny_train_args
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_oci.annotations import ANNOTATIONS_DIR, read_first_environment_states
+from lerobot_oci.annotations import ANNOTATIONS_DIR
 from lerobot_oci.data.record_kitchen import RECORDING_FILE, record_kitchen
-from lerobot_oci.envs.kitchen.state import KitchenSceneState
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import AugmentedInstruction
+from lerobot_oci.envs.kitchen.state import KitchenSceneState, read_first_environment_states
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
 
 BIN = Path(sys.executable).parent
 

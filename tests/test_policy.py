@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import draccus
 import pytest
@@ -209,6 +210,25 @@ def test_model_card_describes_the_oci_checkpoint(tiny_t5):
     assert "- oci" in card and "- franka" in card
 
 
+def test_model_card_shows_the_training_run_and_the_dataset(tiny_t5):
+    """Pins what the card takes from LeRobot's private `_build_card_context`: a LeRobot release that renames or
+    reshapes it fails here, not at a user's `push_to_hub`."""
+    import pandas as pd
+    from lerobot import __version__
+
+    policy, _, _ = _policy(tiny_t5, repo_id="me/oci_kitchen")
+    cfg = SimpleNamespace(steps=4577, batch_size=64, seed=2, optimizer=SimpleNamespace(type="adamw", lr=1e-4))
+    meta = SimpleNamespace(
+        repo_id="me/kitchen", total_episodes=125, total_frames=6000, fps=12, robot_type="franka",
+        tasks=pd.DataFrame(index=["open the microwave door", "turn the light on"]),
+        camera_keys=["observation.images.left"],
+    )  # fmt: skip
+    card = policy.generate_model_card("me/kitchen", "oci", None, None, cfg=cfg, dataset_meta=meta).content
+    assert "| dataset | `me/kitchen`: 125 episodes, 6000 frames at 12 fps |" in card
+    assert f"| training | 4577 steps, batch 64, seed 2, LeRobot {__version__} |" in card
+    assert "Tasks seen in training: `open the microwave door`, `turn the light on`." in card
+
+
 def test_backends_that_look_at_the_frame_get_each_samples_images(tiny_t5, monkeypatch):
     """The instruction step hands a backend every camera of its own sample, as HWC uint8."""
     from lerobot_oci.instruction import AugmentedInstruction
@@ -225,7 +245,7 @@ def test_backends_that_look_at_the_frame_get_each_samples_images(tiny_t5, monkey
             seen.append({name: image.copy() for name, image in images.items()})
             return AugmentedInstruction.plain(instruction)
 
-    monkeypatch.setitem(BACKENDS, "recording", Recording)
+    monkeypatch.setitem(BACKENDS, "recording", lambda: Recording)
     _, preprocessor, _ = _policy(tiny_t5, augment_instruction=True, mllm=MLLMConfig(backend="recording"))
     batch = raw_batch()
     pixels = torch.randint(

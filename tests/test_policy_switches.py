@@ -54,7 +54,6 @@ def test_feature_cache_gives_the_same_loss_and_skips_the_trunk(tiny_t5):
     for _ in range(3):
         torch.testing.assert_close(cached.forward(batch)[0], plain.forward(batch)[0])
     assert len(calls) == 1, "the second and third steps read the cached trunk features"
-    assert len(cached.image_encoder._cache) == 4  # 2 samples x 2 views
     cached.eval()
     cached.predict_action_chunk(batch)
     assert len(calls) == 2, "inference never reads the cache"

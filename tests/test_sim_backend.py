@@ -3,13 +3,23 @@ gives the same boxes the env projects, in the paper's augmented form."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-from lerobot_oci.envs.kitchen.state import ENV_STATE_DIM, KitchenSceneState
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import AugmentedInstruction
+from lerobot_oci.envs.kitchen.state import (
+    ENV_STATE_DIM,
+    FIRST_ENVIRONMENT_STATES_FILE,
+    KITCHEN_QPOS_DIM,
+    TASK_NUMBERS,
+    KitchenSceneState,
+    read_first_environment_states,
+    write_first_environment_states,
+)
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
 from lerobot_oci.mllm import MLLMConfig, make_backend
 
 
@@ -37,6 +47,35 @@ def test_environment_state_round_trips_and_restores_the_scene(env):
 def test_a_foreign_environment_state_is_refused(vector):
     with pytest.raises(ValueError, match="environment_state"):
         KitchenSceneState.from_vector(vector)
+
+
+# The numbers datasets recorded so far carry in their last entry; changing one would silently re-label them.
+RECORDED_TASK_NUMBERS = {"slide_cabinet": 0, "hinge_cabinet": 1, "light_switch": 2, "bottom_burner": 3, "microwave": 4}
+
+
+@pytest.mark.parametrize("task", sorted(RECORDED_TASK_NUMBERS))
+def test_a_stored_state_names_its_task_by_a_fixed_number(task):
+    vector = KitchenSceneState(np.zeros(KITCHEN_QPOS_DIM), np.zeros(3), task).to_vector()
+    assert vector[-1] == RECORDED_TASK_NUMBERS[task]
+    assert KitchenSceneState.from_vector(vector).task == task
+
+
+def test_every_task_has_its_own_state_number():
+    assert set(TASK_NUMBERS) == set(TASKS) and len(set(TASK_NUMBERS.values())) == len(TASKS)
+
+
+def test_the_first_states_side_file_reads_its_layout_and_the_unversioned_one(tmp_path):
+    (tmp_path / "meta").mkdir()
+    states = {0: [0.5] * ENV_STATE_DIM, 3: [0.25] * ENV_STATE_DIM}
+    write_first_environment_states(tmp_path, states)
+    read = read_first_environment_states(tmp_path)
+    assert sorted(read) == [0, 3] and read[3].tolist() == states[3]
+    side_file = tmp_path / FIRST_ENVIRONMENT_STATES_FILE
+    side_file.write_text(json.dumps({"0": states[0]}))  # as datasets recorded before the version was stored
+    assert read_first_environment_states(tmp_path)[0].tolist() == states[0]
+    side_file.write_text(json.dumps({"layout_version": 2, "states": {}}))
+    with pytest.raises(ValueError, match=r"layout version 2.*record-kitchen"):
+        read_first_environment_states(tmp_path)
 
 
 # The direction of each task's object seen from the robot, worked out by hand from the paper's definition

@@ -17,9 +17,8 @@ from conftest import tiny_train_args
 from lerobot.processor import create_transition
 
 from lerobot_oci.annotations import AnnotationStore
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME
 from lerobot_oci.episodes import start_rollout
-from lerobot_oci.instruction import box_iou
+from lerobot_oci.instruction import ROBOT_NAME, box_iou
 from lerobot_oci.mllm import MLLMConfig, make_backend
 from lerobot_oci.mllm.tiny.backend import EMBEDDED_CHECKPOINT, resolve_checkpoint
 from lerobot_oci.processor_oci import InstructionAugmentationStep

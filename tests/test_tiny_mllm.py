@@ -10,20 +10,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_oci.data.tuning import load_tuning_samples, make_tuning_data
 from lerobot_oci.instruction import AugmentedInstruction, GroundedObject, InstructionFormatError, relative_direction
-from lerobot_oci.mllm.tiny import (
-    AnswerGrammar,
-    TinyTrainConfig,
-    TinyVLMConfig,
-    TinyVocabulary,
-    evaluate_samples,
-    load_tiny_vlm,
-    predict,
-    train_tiny_vlm,
-)
-from lerobot_oci.mllm.tiny import training as tiny_training
+from lerobot_oci.mllm.tiny import AnswerGrammar, TinyVLMConfig, TinyVocabulary, load_tiny_vlm, predict
 from lerobot_oci.mllm.tiny.command import train_mllm
+from lerobot_oci.mllm.tiny.shift import allowed_shift, shifted_answer
+from lerobot_oci.mllm.tiny.training import TinyTrainConfig, evaluate_samples, train_tiny_vlm
+from lerobot_oci.mllm.tuning_data import load_tuning_samples, make_tuning_data
 
 SMALL_MODEL = TinyVLMConfig(
     bins=32, image_size=64, cnn_channels=[8, 16, 16, 32], d_model=32, heads=2, encoder_layers=1, decoder_layers=1,
@@ -53,6 +45,11 @@ def trained(tuning_dir, tmp_path_factory) -> tuple[Path, dict]:
     return out, train_tiny_vlm(tuning_dir, out, SMALL_MODEL, SMALL_TRAINING)
 
 
+def _target(vocab: TinyVocabulary, sample) -> list[int]:
+    """The token ids the model is trained to answer `sample` with."""
+    return [token for token, _ in vocab.answer_tokens(sample.kind, sample.grounded)]
+
+
 def test_vocabulary_round_trips_every_answer(samples, tmp_path):
     vocab = TinyVocabulary.build(samples, bins=64)
     vocab.save(tmp_path / "vocabulary.json")
@@ -60,7 +57,7 @@ def test_vocabulary_round_trips_every_answer(samples, tmp_path):
     assert loaded.tokens == vocab.tokens and loaded.name_ids == vocab.name_ids
     half_bin = 0.5 / vocab.bins + 1e-9
     for sample in samples:
-        objects, robot = loaded.decode_answer(loaded.encode_target(sample), sample.kind)
+        objects, robot = loaded.decode_answer(_target(loaded, sample), sample.kind)
         truth = sample.grounded.objects
         assert len(objects) == len(truth)
         for (name, box, direction), obj in zip(objects, truth, strict=True):
@@ -79,8 +76,8 @@ def test_vocabulary_round_trips_every_answer(samples, tmp_path):
 
 def test_malformed_answers_raise(samples):
     vocab = TinyVocabulary.build(samples, bins=32)
-    rewrite = vocab.encode_target(next(s for s in samples if s.kind == "rewrite"))
-    referring = vocab.encode_target(next(s for s in samples if s.kind == "referring"))
+    rewrite = _target(vocab, next(s for s in samples if s.kind == "rewrite"))
+    referring = _target(vocab, next(s for s in samples if s.kind == "referring"))
     box_at = rewrite.index(vocab.box)
     word = vocab.index["knob"]
     loc = vocab.first_loc
@@ -106,11 +103,11 @@ def test_grammar_only_allows_legal_next_tokens(samples):
     vocab = TinyVocabulary.build(samples, bins=32)
     grammar = AnswerGrammar(len(vocab), vocab.bins, vocab.name_ids)
     for kind in ("rewrite", "referring"):  # the true answer is legal at every step
-        answer = vocab.encode_target(next(s for s in samples if s.kind == kind))
+        answer = _target(vocab, next(s for s in samples if s.kind == kind))
         for at, token in enumerate(answer):
             rule, lowest = grammar.next_rule(answer[:at], kind)
             assert grammar.masks[rule][token] and (not vocab.is_loc(token) or token - vocab.first_loc >= lowest)
-    rewrite = vocab.encode_target(next(s for s in samples if s.kind == "rewrite"))
+    rewrite = _target(vocab, next(s for s in samples if s.kind == "rewrite"))
     box_at = rewrite.index(vocab.box)
     assert grammar.next_rule(rewrite[: box_at + 1], "rewrite") == ("loc", 0)
     assert grammar.next_rule(rewrite[: box_at + 3], "rewrite") == ("loc", rewrite[box_at + 1] - vocab.first_loc)
@@ -126,15 +123,15 @@ def test_grammar_only_allows_legal_next_tokens(samples):
 def test_augmentation_moves_boxes_with_the_image_and_recomputes_directions():
     knob = GroundedObject("knob", (0.50, 0.30, 0.54, 0.34), "bottom")  # stale: recomputed from the moved boxes
     answer = AugmentedInstruction("turn the knob", [knob], (0.45, 0.36, 0.90, 0.90))
-    moved = tiny_training._shifted(answer, 0.05, -0.04)
+    moved = shifted_answer(answer, 0.05, -0.04)
     assert moved.objects[0].box == pytest.approx((0.55, 0.26, 0.59, 0.30))
     assert moved.robot_box == pytest.approx((0.50, 0.32, 0.95, 0.86))
     assert moved.objects[0].direction == relative_direction(moved.objects[0].box, moved.robot_box) == "top"
     edge = AugmentedInstruction("turn the knob", [GroundedObject("knob", (0.97, 0.3, 1.0, 0.34), "top")], (0, 0, 1, 1))
-    assert tiny_training._shifted(edge, 0.03, 0.0) is None  # half of the knob would leave the picture
-    assert tiny_training._allowed_shift(5, low_cut=True, high_cut=False) == -5  # cut on the left: move left
-    assert tiny_training._allowed_shift(-5, low_cut=True, high_cut=False) == -5
-    assert tiny_training._allowed_shift(5, low_cut=True, high_cut=True) == 0
+    assert shifted_answer(edge, 0.03, 0.0) is None  # half of the knob would leave the picture
+    assert allowed_shift(5, low_cut=True, high_cut=False) == -5  # cut on the left: move left
+    assert allowed_shift(-5, low_cut=True, high_cut=False) == -5
+    assert allowed_shift(5, low_cut=True, high_cut=True) == 0
 
 
 def test_training_lowers_the_loss_and_the_saved_model_answers_the_same(trained, samples):
@@ -178,19 +175,11 @@ def test_the_saved_model_is_the_average_of_the_weights_not_the_last_step(trained
         torch.testing.assert_close(tensor, average["state"][name], msg=name)
 
 
-def test_resume_finishes_like_an_uninterrupted_run(trained, tuning_dir, tmp_path, monkeypatch):
+def test_resume_finishes_like_an_uninterrupted_run(trained, tuning_dir, tmp_path):
     uninterrupted, _ = trained
-    save = tiny_training._save_checkpoint
-
-    def save_then_stop(folder, state, keep=2):
-        save(folder, state, keep)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(tiny_training, "_save_checkpoint", save_then_stop)
-    with pytest.raises(KeyboardInterrupt):
-        train_tiny_vlm(tuning_dir, tmp_path, SMALL_MODEL, SMALL_TRAINING)
+    stopped = train_tiny_vlm(tuning_dir, tmp_path, SMALL_MODEL, SMALL_TRAINING, stop_at_step=1)
+    assert stopped == {"steps": SMALL_TRAINING.checkpoint_every, "stopped": True, "resumed_from": []}
     assert not (tmp_path / "model.safetensors").exists()
-    monkeypatch.setattr(tiny_training, "_save_checkpoint", save)
     report = train_tiny_vlm(tuning_dir, tmp_path, SMALL_MODEL, SMALL_TRAINING)
     assert report["steps"] == SMALL_TRAINING.steps
     assert report["resumed_from"] == [SMALL_TRAINING.checkpoint_every]

@@ -11,10 +11,10 @@ import pytest
 from PIL import Image
 
 from lerobot_oci.cli import main as cli_main
-from lerobot_oci.data.tuning import REWRITE_FILE, ParaphraseGrammar, load_tuning_samples, make_tuning_data
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import AugmentedInstruction, parse_box
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction, parse_box
 from lerobot_oci.mllm.prompts import rewrite_prompt
+from lerobot_oci.mllm.tuning_data import REWRITE_FILE, ParaphraseGrammar, load_tuning_samples, make_tuning_data
 
 
 @pytest.fixture(scope="module")

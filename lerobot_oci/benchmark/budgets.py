@@ -13,7 +13,7 @@ day or two on a GPU. Every budget runs cell by cell (each finished cell is saved
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 LAYOUT_NOISE = {"fixed": 0.0, "moved": 0.05}
 
@@ -65,9 +65,6 @@ class Budget:
     def training_steps(self, frames: int) -> int:
         """The steps rule for a cell whose demonstrations hold `frames` frames."""
         return self.steps or math.ceil(self.epochs * frames / self.batch_size)
-
-    def with_overrides(self, **changes) -> Budget:
-        return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 
 STANDARD_EPOCHS = 60.0

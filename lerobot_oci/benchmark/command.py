@@ -31,11 +31,11 @@ def _shard(text: str) -> tuple[int, int]:
     return index, count
 
 
-def _models(pairs: list[str]) -> dict[str, str]:
-    bad = [pair for pair in pairs if "=" not in pair]
-    if bad:
-        raise argparse.ArgumentTypeError(f"--mllm-model wants backend=model, got {bad}")
-    return dict(pair.split("=", 1) for pair in pairs)
+def _model_pair(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--mllm-model wants backend=model, got {text!r}")
+    backend, model = text.split("=", 1)
+    return backend, model
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="cells trained and evaluated in parallel")
     parser.add_argument("--shard", type=_shard, default=(0, 1), help="run only cells i, i+n, ... (i/n)")
     parser.add_argument("--device", default="cpu", help="the policies' device (cpu, cuda)")
-    parser.add_argument("--mllm-model", action="append", default=[], help="backend=model (Hub id or folder)")
+    parser.add_argument(
+        "--mllm-model", type=_model_pair, action="append", default=[], help="backend=model (Hub id or folder)"
+    )
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished cells")
     parser.add_argument(
         "--cells", type=Path, default=None, help="folder for the finished cells' records (default OUT/cells)"
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         shard=args.shard,
         device=args.device,
-        models=_models(args.mllm_model),
+        models=dict(args.mllm_model),
         cells=args.cells,
     )
     print((args.out / "results.md").read_text())

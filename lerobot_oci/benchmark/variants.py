@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lerobot_oci.mllm import has_embedding
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -102,10 +104,6 @@ def resolve_variants(names: list[str]) -> list[Variant]:
     return [VARIANTS[name] for name in names]
 
 
-NO_EMBEDDING = frozenset({"none", "sim"})
-"""Backends without an embedding: the ones feature reuse cannot run with."""
-
-
 def backends_for(variant: Variant, backends: list[str]) -> list[str | None]:
     """The backends a variant runs with: None without an MLLM, its own fixed one, or each of the budget's
     backends it can use (feature reuse needs an embedding)."""
@@ -113,4 +111,4 @@ def backends_for(variant: Variant, backends: list[str]) -> list[str | None]:
         return [None]
     if variant.fixed_backend is not None:
         return [variant.fixed_backend]
-    return [b for b in backends if not variant.feature_reuse or b not in NO_EMBEDDING]
+    return [b for b in backends if not variant.feature_reuse or has_embedding(b)]

@@ -23,10 +23,10 @@ import numpy as np
 from lerobot.datasets import LeRobotDataset
 from tqdm import tqdm
 
-from lerobot_oci.annotations import write_first_environment_states
 from lerobot_oci.data.features import add_episode, camera_feature, vector_feature
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
 from lerobot_oci.envs.kitchen.constants import KITCHEN_FPS
+from lerobot_oci.envs.kitchen.state import write_first_environment_states
 from lerobot_oci.envs.kitchen.tasks import resolve_tasks
 
 DEFAULT_REPO_ID = "local/kitchen"

@@ -1,6 +1,6 @@
 """Position-aware MLLM backends behind one interface, built by name from `MLLMConfig`.
 
-Each factory imports its backend's module only when that backend is asked for, so choosing `none` or
+Each entry imports its backend's module only when that backend is asked for, so choosing `none` or
 `sim` never imports a vision-language model.
 """
 
@@ -11,49 +11,50 @@ from collections.abc import Callable
 from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig
 
 
-def _none(config: MLLMConfig) -> MLLMBackend:
+def _none() -> type[MLLMBackend]:
     from lerobot_oci.mllm.none import PlainInstructionBackend
 
-    return PlainInstructionBackend(config)
+    return PlainInstructionBackend
 
 
-def _sim(config: MLLMConfig) -> MLLMBackend:
+def _sim() -> type[MLLMBackend]:
+    # The one backend that knows an environment: the oracle reads the Kitchen simulator's own scene state.
     from lerobot_oci.mllm.sim import SimulatorBackend
 
-    return SimulatorBackend(config)
+    return SimulatorBackend
 
 
-def _florence2(config: MLLMConfig) -> MLLMBackend:
+def _florence2() -> type[MLLMBackend]:
     from lerobot_oci.mllm.florence2 import Florence2Backend
 
-    return Florence2Backend(config)
+    return Florence2Backend
 
 
-def _qwen2_5_vl(config: MLLMConfig) -> MLLMBackend:
+def _qwen2_5_vl() -> type[MLLMBackend]:
     from lerobot_oci.mllm.qwen2_5_vl import Qwen25VLBackend
 
-    return Qwen25VLBackend(config)
+    return Qwen25VLBackend
 
 
-def _llava(config: MLLMConfig) -> MLLMBackend:
+def _llava() -> type[MLLMBackend]:
     from lerobot_oci.mllm.llava import LlavaBackend
 
-    return LlavaBackend(config)
+    return LlavaBackend
 
 
-def _blip2(config: MLLMConfig) -> MLLMBackend:
+def _blip2() -> type[MLLMBackend]:
     from lerobot_oci.mllm.blip2 import Blip2Backend
 
-    return Blip2Backend(config)
+    return Blip2Backend
 
 
-def _tiny(config: MLLMConfig) -> MLLMBackend:
+def _tiny() -> type[MLLMBackend]:
     from lerobot_oci.mllm.tiny.backend import TinyBackend
 
-    return TinyBackend(config)
+    return TinyBackend
 
 
-BACKENDS: dict[str, Callable[[MLLMConfig], MLLMBackend]] = {
+BACKENDS: dict[str, Callable[[], type[MLLMBackend]]] = {
     "none": _none,
     "sim": _sim,
     "florence2": _florence2,
@@ -82,13 +83,32 @@ def weights_identity(config: MLLMConfig) -> str | None:
     return identity(config) if identity else None
 
 
+def backend_class(name: str) -> type[MLLMBackend]:
+    """The class of the backend called `name`, or say which names exist."""
+    try:
+        entry = BACKENDS[name]
+    except KeyError:
+        raise ValueError(f"unknown MLLM backend {name!r}; available: {', '.join(sorted(BACKENDS))}") from None
+    return entry()
+
+
+def has_embedding(name: str) -> bool:
+    """Whether the backend answers with a final-layer embedding (what feature reuse needs), known from its class
+    without loading weights."""
+    return backend_class(name).embedding_dim is not None
+
+
 def make_backend(config: MLLMConfig) -> MLLMBackend:
     """Build the backend `config.backend` names, or say which names exist."""
-    try:
-        factory = BACKENDS[config.backend]
-    except KeyError:
-        raise ValueError(f"unknown MLLM backend {config.backend!r}; available: {', '.join(sorted(BACKENDS))}") from None
-    return factory(config)
+    return backend_class(config.backend)(config)
 
 
-__all__ = ["BACKENDS", "MLLMBackend", "MLLMConfig", "make_backend", "weights_identity"]
+__all__ = [
+    "BACKENDS",
+    "MLLMBackend",
+    "MLLMConfig",
+    "backend_class",
+    "has_embedding",
+    "make_backend",
+    "weights_identity",
+]

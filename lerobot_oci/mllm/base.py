@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import abc
-import hashlib
-import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -58,9 +56,6 @@ class MLLMConfig:
             answer.pop(runtime_only)
         return answer
 
-    def fingerprint_digest(self) -> str:
-        return hashlib.sha256(json.dumps(self.fingerprint(), sort_keys=True).encode()).hexdigest()[:16]
-
 
 class MLLMBackend(abc.ABC):
     """Rewrites an instruction from the first frame of an episode.
@@ -80,7 +75,9 @@ class MLLMBackend(abc.ABC):
     @property
     @abc.abstractmethod
     def embedding_dim(self) -> int | None:
-        """Width of the final-layer embedding the backend returns, or None when it returns none."""
+        """Width of the final-layer embedding the backend returns, or None when it returns none. A backend
+        without an embedding sets the class attribute `embedding_dim = None`, so `has_embedding` can tell from
+        the class alone, before any weights load."""
 
     @abc.abstractmethod
     def augment(

@@ -111,7 +111,7 @@ class FinetuneConfig:
 
 
 def run(args) -> int:
-    from lerobot_oci.data.tuning import load_tuning_samples
+    from lerobot_oci.mllm.tuning_data import load_tuning_samples
 
     config = draccus.parse(FinetuneConfig, args=args.flags)
     backend = make_backend(config.mllm)

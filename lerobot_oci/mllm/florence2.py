@@ -81,7 +81,7 @@ class Florence2Backend(PretrainedBackend):
     def hidden_size(self, model_config: Any) -> int:
         return model_config.text_config.d_model
 
-    def _prompt_inputs(self, image: np.ndarray, instruction: str) -> dict[str, torch.Tensor]:
+    def prompt_inputs(self, image: np.ndarray, instruction: str) -> dict[str, torch.Tensor]:
         """The processor's inputs (image tokens, BOS, prompt, EOS) on the model's device and dtype."""
         return self.on_model(self.processor(images=image, text=grounding_prompt(instruction), return_tensors="pt"))
 
@@ -93,7 +93,7 @@ class Florence2Backend(PretrainedBackend):
         instruction meet: every decoder step reads them through cross-attention. The decoder's states only cover
         the answer, mostly location tokens whose number varies with what was grounded.
         """
-        inputs = self._prompt_inputs(image, instruction)
+        inputs = self.prompt_inputs(image, instruction)
         output = self.model.generate(
             **inputs,
             do_sample=False,
@@ -160,7 +160,7 @@ class Florence2Backend(PretrainedBackend):
         object's name, so the sample's text prompt (written for text-answering MLLMs) is not used. The labels
         hold only the answer, as this is an encoder-decoder: the prompt is the encoder's input, never a target.
         """
-        inputs = self._prompt_inputs(sample.image, sample.grounded.instruction)
+        inputs = self.prompt_inputs(sample.image, sample.grounded.instruction)
         tokenizer = self.processor.tokenizer
         answer = tokenizer(self.location_target(sample.grounded), add_special_tokens=False)["input_ids"]
         labels = [tokenizer.bos_token_id, *answer, tokenizer.eos_token_id]

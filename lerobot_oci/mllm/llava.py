@@ -111,12 +111,12 @@ class LlavaBackend(PretrainedBackend):
             return self.processor.apply_chat_template(conversation, add_generation_prompt=True, tokenize=False)
         return f"USER: {self.processor.image_token}\n{question} ASSISTANT:"
 
-    def _prompt_inputs(self, image: np.ndarray, question: str) -> dict[str, torch.Tensor]:
+    def prompt_inputs(self, image: np.ndarray, question: str) -> dict[str, torch.Tensor]:
         """The processor's inputs (image tokens expanded, BOS added) on the model's device and dtype."""
         return self.on_model(self.processor(images=image, text=self.prompt(question), return_tensors="pt"))
 
     def answer(self, image: np.ndarray, instruction: str) -> tuple[str, torch.Tensor]:
-        inputs = self._prompt_inputs(image, rewrite_prompt(instruction))
+        inputs = self.prompt_inputs(image, rewrite_prompt(instruction))
         tokenizer = self.processor.tokenizer
         sequence = self.model.generate(
             **inputs,
@@ -157,7 +157,7 @@ class LlavaBackend(PretrainedBackend):
         """The prompt exactly as `answer` builds it (a rewrite sample is asked `rewrite_prompt` of its instruction),
         then the target's tokens and EOS, which alone are labelled."""
         question = rewrite_prompt(sample.grounded.instruction) if sample.kind == "rewrite" else sample.prompt
-        inputs = self._prompt_inputs(sample.image, question)
+        inputs = self.prompt_inputs(sample.image, question)
         tokenizer = self.processor.tokenizer
         target = tokenizer(sample.target.strip(), add_special_tokens=False, return_tensors="pt")["input_ids"]
         eos = torch.tensor([[tokenizer.eos_token_id]])

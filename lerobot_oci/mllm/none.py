@@ -14,9 +14,7 @@ class PlainInstructionBackend(MLLMBackend):
     name = "none"
     needs_images = False
 
-    @property
-    def embedding_dim(self) -> None:
-        return None
+    embedding_dim = None  # the plain instruction has no MLLM behind it
 
     def augment(
         self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None

@@ -1,6 +1,6 @@
 """The prompts the generative backends are asked with, and that their tuning data is written in.
 
-One wording for the backends and the tuning sets (`data/tuning.py`), so a model fine-tuned on those sets is
+One wording for the backends and the tuning sets (`tuning_data.py`), so a model fine-tuned on those sets is
 asked exactly what it learned to answer.
 """
 

@@ -78,7 +78,7 @@ class Qwen25VLBackend(PretrainedBackend):
     def alignment_modules(self) -> list[torch.nn.Module]:
         return [self.model.model.visual.merger]
 
-    def _prompt_inputs(self, image: np.ndarray, prompt: str) -> dict[str, torch.Tensor]:
+    def prompt_inputs(self, image: np.ndarray, prompt: str) -> dict[str, torch.Tensor]:
         """The chat-templated user turn (image, then `prompt`) with the assistant's turn opened, as tensors.
 
         Also records the resized image size, `image_grid_thw` (t, h, w in patches) times the patch size.
@@ -97,7 +97,7 @@ class Qwen25VLBackend(PretrainedBackend):
         `repetition_penalty=1.0` overrides the Hub generation config's 1.05: the paper's form repeats the
         robot's box in every sentence, and plain argmax is what `training_inputs` teaches.
         """
-        inputs = self._prompt_inputs(image, rewrite_prompt(instruction))
+        inputs = self.prompt_inputs(image, rewrite_prompt(instruction))
         prompt_length = inputs["input_ids"].shape[1]
         sequences = self.model.generate(
             **inputs, do_sample=False, max_new_tokens=self.config.max_new_tokens, repetition_penalty=1.0
@@ -116,7 +116,7 @@ class Qwen25VLBackend(PretrainedBackend):
 
         The target is tokenized on its own, as generation continues from the prompt's last token.
         """
-        inputs = self._prompt_inputs(sample.image, sample.prompt)
+        inputs = self.prompt_inputs(sample.image, sample.prompt)
         tokenizer = self.processor.tokenizer
         target = tokenizer(sample.target + tokenizer.eos_token, add_special_tokens=False, return_tensors="pt")
         target_ids = target["input_ids"].to(self.config.device)

@@ -11,8 +11,8 @@ import numpy as np
 
 from lerobot_oci.envs.kitchen.cameras import CAMERA_VIEWS, resolve_camera_views
 from lerobot_oci.envs.kitchen.state import KitchenSceneState
-from lerobot_oci.envs.kitchen.tasks import ROBOT_NAME, TASKS
-from lerobot_oci.instruction import AugmentedInstruction
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
 from lerobot_oci.mllm.base import MLLMBackend
 
 
@@ -25,9 +25,7 @@ class SimulatorBackend(MLLMBackend):
         super().__init__(config)
         self._env = None
 
-    @property
-    def embedding_dim(self) -> None:
-        return None
+    embedding_dim = None  # the oracle projects boxes; there is no model whose states could be reused
 
     def augment(
         self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None

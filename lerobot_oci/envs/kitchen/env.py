@@ -21,7 +21,8 @@ from lerobot_oci.envs.kitchen.constants import ARM_JOINTS, KITCHEN_FPS, START_NO
 from lerobot_oci.envs.kitchen.kinematics import ArmKinematics, grasp_pose
 from lerobot_oci.envs.kitchen.scene import SceneCamera, make_fast, subtree_geoms
 from lerobot_oci.envs.kitchen.state import ENV_STATE_DIM, KitchenSceneState
-from lerobot_oci.envs.kitchen.tasks import ROBOT_BODIES, ROBOT_NAME, KitchenTask, resolve_tasks
+from lerobot_oci.envs.kitchen.tasks import ROBOT_BODIES, KitchenTask, resolve_tasks
+from lerobot_oci.instruction import ROBOT_NAME
 
 KITCHEN_ROOT_BODY = "desk"
 KETTLE_JOINT = "kettle"
@@ -207,7 +208,7 @@ class FrankaKitchenEnv(gym.Env):
         target = centre + self.np_random.uniform(-1, 1, 3) * self.start_noise
         q = self.kinematics.solve(self.data, target, rotation, q_start=q_centre)
         self.data.qpos[:ARM_JOINTS] = q
-        self.data.qpos[7:9] = 0.04
+        self.data.qpos[7:9] = 0.04  # the two finger joints after the 7 arm joints: 4 cm each is the hand fully open
         self._robot.set_state(self.data.qpos.copy(), np.zeros(self.model.nv))
 
     def _observation(self, robot_obs: np.ndarray) -> dict[str, Any]:

@@ -98,7 +98,6 @@ TASKS: dict[str, KitchenTask] = {
     )
 }
 
-ROBOT_NAME = "robotic arm"
 ROBOT_BODIES = ("panda0_link0",)
 
 

@@ -19,6 +19,7 @@ from PIL import Image
 from lerobot_oci.instruction import AugmentedInstruction, GroundedObject
 from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, pool_tokens
 from lerobot_oci.mllm.prompts import rewrite_prompt
+from lerobot_oci.mllm.tiny.inference import WEIGHTS_FILE, load_tiny_vlm, predict
 
 EMBEDDED_CHECKPOINT = "embedded"
 """`--policy.mllm.model=embedded` (the default): the checkpoint `train-mllm` made that ships inside the package."""
@@ -41,8 +42,6 @@ def resolve_checkpoint(reference: str) -> Path:
 def weights_digest(reference: str | None) -> str:
     """The first 16 hex digits of the sha256 of the checkpoint's weights: what tells a retrained checkpoint, or a
     newer shipped one, from the weights an annotation was made with."""
-    from lerobot_oci.mllm.tiny.training import WEIGHTS_FILE
-
     weights = resolve_checkpoint(reference or EMBEDDED_CHECKPOINT) / WEIGHTS_FILE
     if not weights.is_file():
         raise FileNotFoundError(f"{weights} is missing: not a saved tiny VLM")
@@ -71,8 +70,6 @@ class TinyBackend(MLLMBackend):
 
     def load_weights(self) -> None:
         if self.model is None:
-            from lerobot_oci.mllm.tiny.training import load_tiny_vlm
-
             self.model, self.vocabulary = load_tiny_vlm(resolve_checkpoint(self.reference))
             self.model.eval()
 
@@ -83,8 +80,6 @@ class TinyBackend(MLLMBackend):
     def augment(
         self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None
     ) -> AugmentedInstruction:
-        from lerobot_oci.mllm.tiny.training import predict
-
         _, image = self.camera_image(images)
         self.load_weights()
         size = self.model.config.image_size

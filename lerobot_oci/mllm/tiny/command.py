@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from lerobot_oci.data.tuning import INFO_FILE, load_tuning_samples, make_tuning_data
 from lerobot_oci.envs.kitchen.randomise import SceneRandomisation
+from lerobot_oci.mllm.tuning_data import INFO_FILE, load_tuning_samples, make_tuning_data
 
 HELDOUT_SEED_OFFSET = 7919
 CARD = """# tiny position-aware MLLM (lerobot-oci)
@@ -49,9 +49,18 @@ embedding out), not open-vocabulary grounding.
 """
 
 
-def train_mllm(out: Path, scenes: int, heldout_scenes: int, paraphrases: int, steps: int | None, seed: int) -> dict:
-    """Run (or resume) every stage; the held-out scores."""
-    from lerobot_oci.mllm.tiny.training import TinyTrainConfig, evaluate_samples, load_tiny_vlm, train_tiny_vlm
+def train_mllm(
+    out: Path,
+    scenes: int,
+    heldout_scenes: int,
+    paraphrases: int,
+    steps: int | None,
+    seed: int,
+    stop_at_step: int | None = None,
+) -> dict:
+    """Run (or resume) every stage; the held-out scores (none when the training stopped at `stop_at_step`)."""
+    from lerobot_oci.mllm.tiny.inference import load_tiny_vlm
+    from lerobot_oci.mllm.tiny.training import TinyTrainConfig, evaluate_samples, train_tiny_vlm
 
     data = out / "data"
     splits = {
@@ -71,7 +80,9 @@ def train_mllm(out: Path, scenes: int, heldout_scenes: int, paraphrases: int, st
             shutil.rmtree(folder, ignore_errors=True)
             print(make_tuning_data(folder, **kwargs).summary())
     train_config = TinyTrainConfig() if steps is None else TinyTrainConfig(steps=steps)
-    training = train_tiny_vlm(data / "train", out / "model", train_config=train_config)
+    training = train_tiny_vlm(data / "train", out / "model", train_config=train_config, stop_at_step=stop_at_step)
+    if training.get("stopped"):
+        return {"scores": None, "training": training, "settings": asdict(train_config)}
     model, vocabulary = load_tiny_vlm(out / "model")
     scores = evaluate_samples(model, vocabulary, load_tuning_samples(data / "heldout"))
     (out / "model" / "heldout_scores.json").write_text(json.dumps(scores, indent=1))
@@ -107,10 +118,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--paraphrases", type=int, default=4, help="extra wordings per rewrite instruction")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the default config's)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--stop-at-step", type=int, default=None, help="end at the first checkpoint from this step on; rerun to resume"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    result = train_mllm(args.out, args.scenes, args.heldout_scenes, args.paraphrases, args.steps, args.seed)
+    result = train_mllm(
+        args.out, args.scenes, args.heldout_scenes, args.paraphrases, args.steps, args.seed, args.stop_at_step
+    )
+    if result["scores"] is None:
+        print(f"stopped at step {result['training']['steps']}; run the same command again to resume")
+        return 0
     print(json.dumps(result["scores"], indent=1))
     model = args.out / "model"
     print(f"model and card in {model}; use --policy.mllm.backend=tiny --policy.mllm.model={model}")

@@ -1,4 +1,4 @@
-"""Training the tiny VLM from scratch on a tuning set, as the paper's two stages, and reading it back.
+"""Training the tiny VLM from scratch on a tuning set, as the paper's two stages, and scoring it on held-out data.
 
 Stage 1 is referring detection only (every object of every scene: where is X -> box); stage 2 mixes in the
 instruction rewrites. Each step draws a few images and several of each image's prompts, so one CNN pass
@@ -16,38 +16,30 @@ import math
 import time
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from tqdm import tqdm
 
-from lerobot_oci.data.tuning import load_tuning_samples
 from lerobot_oci.instruction import (
     ROBOT_NAME,
     AugmentedInstruction,
-    Box,
-    GroundedObject,
     InstructionFormatError,
     box_iou,
-    relative_direction,
 )
 from lerobot_oci.mllm.prompts import referring_prompt
+from lerobot_oci.mllm.tiny.inference import predict, save_tiny_vlm
 from lerobot_oci.mllm.tiny.model import TinyVLM, TinyVLMConfig, image_batch, prompt_batch
+from lerobot_oci.mllm.tiny.shift import allowed_shift, reaches_edge, shifted_answer
 from lerobot_oci.mllm.tiny.vocabulary import TinyVocabulary
 from lerobot_oci.mllm.tuning import TuningSample
+from lerobot_oci.mllm.tuning_data import load_tuning_samples
 
-CONFIG_FILE, WEIGHTS_FILE, VOCAB_FILE, TRAINING_FILE = (
-    "config.json",
-    "model.safetensors",
-    "vocabulary.json",
-    "training.json",
-)
+TRAINING_FILE = "training.json"
 CHECKPOINTS_DIR = "checkpoints"
 
 
@@ -125,49 +117,11 @@ class _Pool:
     def add(self, image: int, kind: str, prompt: str, grounded: AugmentedInstruction, vocab: TinyVocabulary) -> None:
         for box in [grounded.robot_box, *(o.box for o in grounded.objects)]:
             if box is not None:
-                self.cut[image] = [a or b for a, b in zip(self.cut[image], _reaches_edge(box), strict=True)]
+                self.cut[image] = [a or b for a, b in zip(self.cut[image], reaches_edge(box), strict=True)]
         self.by_image[image][kind].append(len(self.kinds))
         self.kinds.append(kind)
         self.prompts.append(vocab.encode_prompt(prompt))
         self.grounded.append(grounded)
-
-
-def _reaches_edge(box: Box) -> list[bool]:
-    return [box[0] <= 0.0, box[1] <= 0.0, box[2] >= 1.0, box[3] >= 1.0]
-
-
-def _allowed_shift(shift: int, low_cut: bool, high_cut: bool) -> int:
-    """A box cut by the image's edge goes on beyond it, where a shift would show repeated edge pixels instead
-    of the rest of the object: such an image only moves towards that edge (and not at all if cut on both)."""
-    if low_cut and high_cut:
-        return 0
-    if (low_cut and shift > 0) or (high_cut and shift < 0):
-        return -shift
-    return shift
-
-
-def _shift_box(box: Box, dx: float, dy: float) -> Box:
-    x0, y0, x1, y1 = box
-    clip = lambda v: min(max(v, 0.0), 1.0)  # noqa: E731
-    return clip(x0 + dx), clip(y0 + dy), clip(x1 + dx), clip(y1 + dy)
-
-
-def _shifted(grounded: AugmentedInstruction, dx: float, dy: float) -> AugmentedInstruction | None:
-    """The answer for the image moved by (dx, dy) (fractions of its size), directions recomputed, or None if
-    that pushes half of a box out of the picture (the answer would no longer describe the object)."""
-    robot = _shift_box(grounded.robot_box, dx, dy)
-    objects = [GroundedObject(o.name, _shift_box(o.box, dx, dy), o.direction) for o in grounded.objects]
-    for before, after in zip(
-        [grounded.robot_box, *(o.box for o in grounded.objects)], [robot, *(o.box for o in objects)], strict=True
-    ):
-        if _area(after) < 0.5 * _area(before):
-            return None
-    objects = [GroundedObject(o.name, o.box, relative_direction(o.box, robot)) for o in objects]
-    return AugmentedInstruction(grounded.instruction, objects, robot)
-
-
-def _area(box: Box) -> float:
-    return max(box[2] - box[0], 0.0) * max(box[3] - box[1], 0.0)
 
 
 class _Batcher:
@@ -203,14 +157,14 @@ class _Batcher:
         answers: list[AugmentedInstruction] = []
         for row, image in enumerate(image_ids):
             kinds, (left, top, right, bottom) = self.pool.by_image[image], self.pool.cut[image]
-            shifts[row] = [_allowed_shift(shifts[row][0], left, right), _allowed_shift(shifts[row][1], top, bottom)]
+            shifts[row] = [allowed_shift(shifts[row][0], left, right), allowed_shift(shifts[row][1], top, bottom)]
             chosen = []
             for _ in range(c.prompts_per_image):
                 wants_rewrite = not stage_one and float(self._uniform(1)) < c.rewrite_share
                 kind = "rewrite" if (wants_rewrite and "rewrite" in kinds) or "referring" not in kinds else "referring"
                 chosen.append(self._pick(kinds[kind]))
             dx, dy = shifts[row][0] / w, shifts[row][1] / h
-            moved = [_shifted(self.pool.grounded[sample], dx, dy) for sample in chosen]
+            moved = [shifted_answer(self.pool.grounded[sample], dx, dy) for sample in chosen]
             if any(answer is None for answer in moved):  # keep this image where it is
                 shifts[row], moved = [0, 0], [self.pool.grounded[sample] for sample in chosen]
             picked += [(row, sample) for sample in chosen]
@@ -364,9 +318,13 @@ def train_tiny_vlm(
     out_dir: str | Path,
     model_config: TinyVLMConfig | None = None,
     train_config: TinyTrainConfig | None = None,
+    stop_at_step: int | None = None,
 ) -> dict:
     """Train on the tuning set in `train_dir`, resuming from `out_dir/checkpoints/` if a run was cut short, and
-    save the model to `out_dir`. Returns the final losses and the wall time (summed over resumed calls)."""
+    save the model to `out_dir`. Returns the final losses and the wall time (summed over resumed calls).
+
+    `stop_at_step` ends the call at the first checkpoint at or after that step, with the model not yet saved
+    (the report says `stopped`): a long training cut into time-boxed runs, each resuming where the last ended."""
     started = time.monotonic()
     train_config = train_config or TinyTrainConfig()
     torch.set_num_threads(train_config.threads)
@@ -454,6 +412,9 @@ def train_tiny_vlm(
                 "average": average.to_dict() if average is not None else None,
             }
             _save_checkpoint(out_dir / CHECKPOINTS_DIR, state)
+            if stop_at_step is not None and stop_at_step <= step < train_config.steps:
+                bar.close()
+                return {"steps": step, "stopped": True, "resumed_from": resumed_from}
     bar.close()
 
     wall = elapsed + time.monotonic() - started
@@ -476,69 +437,7 @@ def train_tiny_vlm(
     return report
 
 
-# Saving and loading -------------------------------------------------------------------------------------------
-
-
-def save_tiny_vlm(model: TinyVLM, vocab: TinyVocabulary, out_dir: str | Path) -> None:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / CONFIG_FILE).write_text(json.dumps(model.config.to_dict(), indent=1))
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, out_dir / WEIGHTS_FILE)
-    vocab.save(out_dir / VOCAB_FILE)
-
-
-def load_tiny_vlm(path: str | Path) -> tuple[TinyVLM, TinyVocabulary]:
-    """The model (in eval mode) and vocabulary saved in `path`, with errors that say which file is wrong."""
-    path = Path(path)
-    for name in (CONFIG_FILE, WEIGHTS_FILE, VOCAB_FILE):
-        if not (path / name).is_file():
-            raise FileNotFoundError(f"{path / name} is missing: {path} is not a saved tiny VLM")
-    try:
-        record = json.loads((path / CONFIG_FILE).read_text())
-        known = {f.name for f in fields(TinyVLMConfig)}
-        if not isinstance(record, dict) or set(record) - known:
-            raise TypeError(f"unknown keys {sorted(set(record) - known) if isinstance(record, dict) else record}")
-        config = TinyVLMConfig(**record)
-    except (json.JSONDecodeError, TypeError) as error:
-        raise ValueError(f"{path / CONFIG_FILE} is not a tiny-VLM config ({error})") from None
-    vocab = TinyVocabulary.load(path / VOCAB_FILE)
-    if len(vocab) != config.vocab_size or vocab.bins != config.bins:
-        raise ValueError(
-            f"{path / VOCAB_FILE} has {len(vocab)} tokens and {vocab.bins} bins, but {path / CONFIG_FILE} expects "
-            f"{config.vocab_size} tokens and {config.bins} bins"
-        )
-    try:
-        weights = load_file(path / WEIGHTS_FILE)
-    except (SafetensorError, OSError, ValueError) as error:
-        raise ValueError(f"{path / WEIGHTS_FILE} is corrupt or not a safetensors file ({error})") from None
-    model = TinyVLM(config)
-    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-    found = {k: tuple(v.shape) for k, v in weights.items()}
-    if expected != found:
-        problems = [f"missing {k}" for k in expected.keys() - found.keys()]
-        problems += [f"unexpected {k}" for k in found.keys() - expected.keys()]
-        problems += [
-            f"{k}: {found[k]} != {expected[k]}" for k in expected.keys() & found.keys() if found[k] != expected[k]
-        ]
-        raise ValueError(f"{path / WEIGHTS_FILE} does not fit {path / CONFIG_FILE}: {'; '.join(sorted(problems)[:5])}")
-    model.load_state_dict(weights)
-    return model.eval(), vocab
-
-
 # Evaluation ---------------------------------------------------------------------------------------------------
-
-
-def predict(
-    model: TinyVLM,
-    vocab: TinyVocabulary,
-    images: Sequence[np.ndarray],
-    prompts: Sequence[str],
-    kinds: Sequence[str],
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Greedy answer ids and encoder states for HWC uint8 images, their prompts and the prompts' answer kinds
-    ("referring" or "rewrite"), in one batch."""
-    ids, mask = prompt_batch([vocab.encode_prompt(p) for p in prompts], model.config.max_prompt_len)
-    return model.generate(image_batch(images), ids, mask, kinds, model.config.max_target_len)
 
 
 @torch.no_grad()

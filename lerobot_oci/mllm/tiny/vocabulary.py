@@ -120,9 +120,6 @@ class TinyVocabulary:
             tokens += [(self.box, None), *self._box_tokens(obj.box), (self.index[direction_token(obj.direction)], None)]
         return [*tokens, (self.robot, None), *self._box_tokens(grounded.robot_box), (self.eos, None)]
 
-    def encode_target(self, sample: TuningSample) -> list[int]:
-        return [token for token, _ in self.answer_tokens(sample.kind, sample.grounded)]
-
     def _box_tokens(self, box: Box) -> list[tuple[int, float | None]]:
         return [(self.first_loc + self.quantise(v), float(v)) for v in box]
 

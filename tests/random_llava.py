@@ -1,8 +1,9 @@
 """A LLaVA folder of the paper's architecture with random weights, for machines that cannot download weights.
 
 Tests build tiny ones to run the `llava` backend end to end; `examples/benchmark_mllm.py` builds a larger one
-to measure offloading and latency. Its answers are noise until it is tuned: it exercises the real loading,
-generation, parsing and memory paths, never stands in for the real model's output.
+to measure offloading and latency (so it lives with the tests and is not shipped in the package). Its answers
+are noise until it is tuned: it exercises the real loading, generation, parsing and memory paths, never stands
+in for the real model's output.
 """
 
 from __future__ import annotations

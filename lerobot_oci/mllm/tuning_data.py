@@ -42,7 +42,7 @@ class ParaphraseGrammar:
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> ParaphraseGrammar:
-        source = Path(path) if path else files("lerobot_oci.data").joinpath("kitchen_paraphrases.json")
+        source = Path(path) if path else files("lerobot_oci.mllm").joinpath("kitchen_paraphrases.json")
         grammar = json.loads(source.read_text())
         return cls(grammar["templates"], grammar["held_out_templates"], grammar["tasks"])
 
