@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_oci.annotations import ask_backend
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction, box_iou
 from lerobot_oci.mllm import MLLMConfig, make_backend
+from lerobot_oci.mllm.answers import ask_backend
 from lerobot_oci.mllm.tuning_data import ParaphraseGrammar, load_tuning_samples
 
 TARGETS = {"mean_iou": 0.70, "direction_accuracy": 0.95, "parse_rate": 0.99}

@@ -26,16 +26,18 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 import torch
 from lerobot.datasets import LeRobotDataset
+from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 from tqdm import tqdm
 
 from lerobot_oci.envs.kitchen.state import read_first_environment_states
-from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError
+from lerobot_oci.flags import parse_flags
+from lerobot_oci.instruction import AugmentedInstruction
 from lerobot_oci.mllm import MLLMBackend, MLLMConfig, make_backend, weights_identity
+from lerobot_oci.mllm.answers import ask_backend
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +49,8 @@ PARTS_DIR = "parts"
 
 
 class AnnotationMismatchError(ValueError):
-    """Stored annotations were made by another backend or config than the one asked for."""
+    """Stored annotations cannot be used as they are: made by another backend, config or weights than the ones
+    asked for, or their files are cut, missing or disagree with each other or with the dataset."""
 
 
 def annotations_dir(root: str | Path, config: MLLMConfig) -> Path:
@@ -69,30 +72,33 @@ class AnnotationStore:
 
     @classmethod
     def load(cls, root: str | Path, config: MLLMConfig) -> AnnotationStore:
+        """The set, checked whole: a missing, cut or inconsistent file is one line naming it and the command that
+        makes the set again, never an answer read wrong or a zero embedding in place of a lost one."""
         folder = annotations_dir(root, config)
+        redo = redo_command(root, config)
         info_path = folder / INFO_FILE
         if not info_path.exists():
-            raise FileNotFoundError(
-                f"no complete '{config.backend}' annotations in {folder}; make them with: {redo_command(root, config)}"
-            )
-        info = json.loads(info_path.read_text())
-        if info["fingerprint"] != config.fingerprint():
+            raise FileNotFoundError(f"no complete '{config.backend}' annotations in {folder}; make them with: {redo}")
+        info = _read_json(info_path, redo)
+        if info.get("fingerprint") != config.fingerprint():
             raise AnnotationMismatchError(
-                f"the annotations in {folder} were made with {info['fingerprint']}, but the policy's MLLM is "
-                f"{config.fingerprint()}; redo them with: {redo_command(root, config)}"
+                f"the annotations in {folder} were made with {info.get('fingerprint')}, but the policy's MLLM is "
+                f"{config.fingerprint()}; redo them with: {redo}"
             )
         made_by, loads = info.get("weights"), weights_identity(config)
         if made_by != loads:
             raise AnnotationMismatchError(
                 f"the annotations in {folder} were made by '{config.backend}' weights {made_by or '(unrecorded)'}, "
-                f"but {config.model or 'its default checkpoint'} now holds weights {loads}; redo them with: "
-                f"{redo_command(root, config)}"
+                f"but {config.model or 'its default checkpoint'} now holds weights {loads}; redo them with: {redo}"
             )
-        records = {r["episode_index"]: r for r in _read_jsonl(folder / RECORDS_FILE)}
-        embeddings_path = folder / EMBEDDINGS_FILE
-        embeddings = load_file(str(embeddings_path)) if embeddings_path.exists() else {}
-        if len(records) != info["episodes"]:
-            raise ValueError(f"{folder} lists {len(records)} episodes but info.json says {info['episodes']}")
+        records = _read_records(folder / RECORDS_FILE, redo)
+        dataset_episodes = _read_json(Path(root) / "meta" / "info.json", redo).get("total_episodes")
+        if set(records) != set(range(info["episodes"])) or info["episodes"] != dataset_episodes:
+            raise AnnotationMismatchError(
+                f"{folder / RECORDS_FILE} holds {len(records)} episodes, its info.json says {info['episodes']} and the "
+                f"dataset has {dataset_episodes}; redo them with: {redo}"
+            )
+        embeddings = _read_embeddings(folder, records, info.get("embedding_dim"), redo)
         return cls(folder, records, embeddings)
 
     def get(self, episode_index: int, task: str) -> AugmentedInstruction:
@@ -151,6 +157,8 @@ def annotate_dataset(
         desc = f"annotating with '{config.backend}'{rank}"
         for episode in tqdm(mine, desc=desc, unit="ep", disable=not state.is_local_main_process):
             images, task = first_frame(dataset, episode)
+            if not isinstance(task, str) or not task.strip():
+                raise ValueError(f"episode {episode} of {root} has an empty task: OCI needs an instruction per episode")
             answer, error = ask_backend(backend, images, task, states.get(episode))
             if error is not None:
                 logger.warning("OCI annotate fallback: episode %d: %s; keeping the plain instruction", episode, error)
@@ -189,6 +197,11 @@ def ensure_annotations(root: str | Path, config: MLLMConfig) -> Path:
 def open_dataset(root: str | Path) -> LeRobotDataset:
     """A local LeRobot dataset by folder (the repo id is only a label here)."""
     root = Path(root)
+    if not (root / "meta" / "info.json").is_file():  # else LeRobot would look it up on the Hub, making the folder
+        raise FileNotFoundError(
+            f"--dataset.root={root}: no LeRobot dataset there (meta/info.json is missing); give a dataset's folder "
+            "or record one with `lerobot-oci record-kitchen`"
+        )
     return LeRobotDataset(repo_id=f"local/{root.name}", root=root)
 
 
@@ -200,15 +213,59 @@ def first_frame(dataset: LeRobotDataset, episode: int) -> tuple[dict[str, np.nda
     return images, item["task"]
 
 
-def ask_backend(
-    backend: MLLMBackend, images: dict[str, np.ndarray], task: str, environment_state: np.ndarray | None
-) -> tuple[AugmentedInstruction, str | None]:
-    """The backend's answer for one first frame, or the plain instruction and why, when the answer is unusable
-    (unparseable, or the model failed at run time); a misconfiguration (`ValueError`) still raises."""
+def _read_json(path: Path, redo: str) -> dict:
     try:
-        return backend.augment(images, task, environment_state), None
-    except (InstructionFormatError, RuntimeError) as error:
-        return AugmentedInstruction.plain(task), str(error)
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} is missing; make the annotations again with: {redo}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise AnnotationMismatchError(f"{path} is not valid JSON ({error}); redo it with: {redo}") from None
+    if not isinstance(record, dict):
+        raise AnnotationMismatchError(f"{path} is not a JSON object; redo it with: {redo}")
+    return record
+
+
+def _read_records(path: Path, redo: str) -> dict[int, dict]:
+    """A finished set's records, every line whole (unlike the parts of a run in progress, nothing is redone)."""
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing; make the annotations again with: {redo}")
+    records = {}
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            record = json.loads(line)
+            records[int(record["episode_index"])] = record
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise AnnotationMismatchError(
+                f"{path}:{number} is not a whole annotation record; redo with: {redo}"
+            ) from None
+    return records
+
+
+def _read_embeddings(folder: Path, records: dict[int, dict], width: int | None, redo: str) -> dict[str, np.ndarray]:
+    """Every embedding a record says it has, of the set's width and finite."""
+    wanted = {_embedding_key(e) for e, record in records.items() if record.get("has_embedding")}
+    if not wanted:
+        return {}
+    path = folder / EMBEDDINGS_FILE
+    try:
+        embeddings = load_file(str(path))
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"{path} is missing ({len(wanted)} episodes have an embedding); redo with: {redo}"
+        ) from None
+    except (SafetensorError, OSError) as error:  # a cut or corrupt file
+        raise AnnotationMismatchError(f"{path} cannot be read ({error}); redo with: {redo}") from None
+    missing = sorted(wanted - embeddings.keys())
+    wrong = sorted(k for k in wanted & embeddings.keys() if embeddings[k].shape[-1] != width)
+    broken = sorted(k for k in wanted & embeddings.keys() if not np.isfinite(embeddings[k]).all())
+    for problem, keys in (
+        ("has no", missing),
+        (f"has another width than {width} for", wrong),
+        ("has non-finite values for", broken),
+    ):
+        if keys:
+            raise AnnotationMismatchError(f"{path} {problem} {len(keys)} episodes ({keys[0]}, ...); redo with: {redo}")
+    return embeddings
 
 
 def _to_uint8_hwc(image: torch.Tensor) -> np.ndarray:
@@ -307,13 +364,13 @@ TAKES_DRACCUS_FLAGS = True
 
 
 def run(args: argparse.Namespace) -> int:
-    config = draccus.parse(AnnotateConfig, args=args.flags)
+    config = parse_flags(AnnotateConfig, args.flags, "annotate")
     if config.mllm.backend == "none":
         print("annotate: --mllm.backend=none has nothing to annotate (the plain instruction is used)", file=sys.stderr)
         return 1
     try:
         report = annotate_dataset(config.dataset.root, config.mllm, overwrite=config.overwrite)
-    except (FileNotFoundError, AnnotationMismatchError) as error:
+    except (FileNotFoundError, ValueError) as error:  # our one-line messages (mismatch, misconfiguration)
         print(f"annotate: {error}", file=sys.stderr)
         return 1
     print(report.summary())

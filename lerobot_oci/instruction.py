@@ -52,6 +52,28 @@ _DIRECTION_SENTENCE = re.compile(
 _AT_SENTENCE = re.compile(rf"\s*The (?P<name>[^.\[\]]+?) is at (?P<box>{_BOX})\s*\.", flags=re.IGNORECASE)
 # Looser wordings an MLLM may use for the paper's eight directions.
 _DIRECTION_SYNONYMS = {"lower": "bottom", "below": "bottom", "above": "top", "up": "top"}
+_ARTICLES = frozenset({"the", "a", "an"})
+_SUFFIXES = ("ing", "ed", "es", "s", "e")
+
+
+def _stem(word: str) -> str:
+    """Crude stem, so "sliding cabinet" still counts as named by "slide the cabinet door", "boxes" by "box"."""
+    for suffix in _SUFFIXES:
+        if word.endswith(suffix) and len(word) - len(suffix) >= 3:
+            return word[: -len(suffix)]
+    return word
+
+
+def name_words(text: str) -> list[str]:
+    """The words that name things in `text`: lower case, stemmed, articles left out."""
+    return [_stem(word) for word in re.findall(r"[a-z0-9]+", text.lower()) if word not in _ARTICLES]
+
+
+def refers_to(name: str, text: str) -> bool:
+    """Whether `text` names the object: every word of its name occurs there, up to case, articles and suffix."""
+    said = set(name_words(text))
+    words = name_words(name)
+    return bool(words) and all(word in said for word in words)
 
 
 def validate_box(box: tuple[float, ...] | list[float]) -> Box:
@@ -80,6 +102,68 @@ def normalise_direction(words: str) -> str:
     if direction not in DIRECTIONS:
         raise InstructionFormatError(f"unknown direction {words!r}; expected one of {', '.join(DIRECTIONS)}")
     return direction
+
+
+def _parsed_box(text: str) -> Box:
+    """A box an MLLM wrote, which must also enclose something: a zero-area box grounds nothing."""
+    box = parse_box(text)
+    if box[2] <= box[0] or box[3] <= box[1]:
+        raise InstructionFormatError(f"box {list(box)} has zero area")
+    return box
+
+
+def _boxed_mentions(body: str) -> list[tuple[str, Box]]:
+    """Each box of the instruction with the words before it (back to the previous box or sentence end)."""
+    mentions, start = [], 0
+    for match in BOX_PATTERN.finditer(body):
+        before = re.split(r"[.!?;]", body[start : match.start()])[-1]
+        mentions.append((before.strip(), _parsed_box(match.group())))
+        start = match.end()
+    return mentions
+
+
+_PHRASE_BREAKS = _ARTICLES | {"of", "on", "in", "into", "onto", "to", "at", "by", "with", "from", "and", "or", "next"}
+"""Words after which a noun phrase starts: its name is what follows the last of them."""
+
+
+def _mention_name(words: str) -> str | None:
+    """The noun phrase that ends `words` (one to four words after the last article or preposition), or None."""
+    tokens = words.split()
+    cuts = [i for i, token in enumerate(tokens) if token.lower() in _PHRASE_BREAKS]
+    if cuts and 1 <= len(tokens) - cuts[-1] - 1 <= 4:
+        return " ".join(tokens[cuts[-1] + 1 :])
+    return None
+
+
+def _find_box(name: str, body: str, mentions: list[tuple[str, Box]], at_boxes: dict[str, Box]) -> tuple[str, Box]:
+    """The name the instruction uses for the object a direction sentence calls `name`, and its box."""
+    inlines = list(re.finditer(rf"(?<!\w){re.escape(name)}\s*(?P<box>{_BOX})", body, flags=re.IGNORECASE))
+    if len({m["box"] for m in inlines}) > 1:
+        raise InstructionFormatError(f"{name!r} could be any of {[m.group() for m in inlines]}")
+    if inlines:
+        inline = inlines[0]
+        said = body[inline.start() : inline.start() + len(name)]
+        phrase = _mention_name(re.split(r"[.!?;]", body[: inline.start() + len(name)])[-1])
+        # "the polar bear [box]" named "bear" in its sentence: the object keeps the instruction's whole name
+        longer = phrase is not None and phrase.lower().endswith(said.lower())
+        return phrase if longer else said, _parsed_box(inline["box"])
+    exact = {at_name: box for at_name, box in at_boxes.items() if at_name.lower() == name.lower()}
+    if exact:
+        return next(iter(exact.items()))
+    head, words = name_words(name)[-1:], set(name_words(name))
+
+    def names_it(phrase: str) -> bool:  # the same head word, or every word of the name said in the phrase
+        return bool(head) and (name_words(phrase)[-1:] == head or words <= set(name_words(phrase)))
+
+    candidates = [(_mention_name(m) or m.split()[-1], box) for m, box in mentions if m and names_it(m)]
+    candidates += [(at_name, box) for at_name, box in at_boxes.items() if names_it(at_name)]
+    if not candidates:
+        raise InstructionFormatError(f"no box for {name!r}")
+    overlap = [len(words & set(name_words(candidate))) for candidate, _ in candidates]
+    best = [c for c, score in zip(candidates, overlap, strict=True) if score == max(overlap)]
+    if len({box for _, box in best}) > 1:
+        raise InstructionFormatError(f"{name!r} could be any of {[c for c, _ in best]}")
+    return best[0]
 
 
 def format_box(box: Box) -> str:
@@ -205,32 +289,38 @@ class AugmentedInstruction:
         """Read an augmented instruction (the paper's form, or an MLLM's looser one) back into data.
 
         Objects come from the direction sentences ("The X is on the D of the robotic arm [box]."); each one's
-        box is the one right after its name in the instruction, or in "The X is at [box].". Text with no
-        direction sentence is a plain instruction. Boxes out of [0, 1], inverted boxes, unknown directions,
-        objects without a box and text with no instruction left raise `InstructionFormatError`.
+        box is the one right after its name in the instruction, or in "The X is at [box].", or else the one
+        after the mention that names the same thing more loosely (the paper's own example calls the "polar
+        bear [box]" of its instruction "The white polar bear" in its sentence: same head word, other words
+        dropped or added, any case, articles and plurals); the object takes the instruction's name for it. Text
+        with no direction sentence and no bracket is a plain instruction. Boxes out of [0, 1], inverted or of
+        zero area, unknown directions, objects without a box or with two candidates, brackets left unread (a
+        half-parsed answer) and text with no instruction left raise `InstructionFormatError`.
         """
         if not isinstance(text, str) or not text.strip():
             raise InstructionFormatError("the augmented instruction is empty")
         directions = list(_DIRECTION_SENTENCE.finditer(text))
         if not directions:
+            if "[" in text or "]" in text:
+                raise InstructionFormatError(
+                    "no direction sentence could be read, yet the text has brackets (a box that is not four "
+                    f"numbers, or a phrasing the parser does not know): {text!r}"
+                )
             return cls.plain(text.strip())
-        robot_boxes = {parse_box(m["robot"]) for m in directions if m["robot"]}
+        robot_boxes = {_parsed_box(m["robot"]) for m in directions if m["robot"]}
         if len(robot_boxes) != 1:
             raise InstructionFormatError(f"expected one box for the {ROBOT_NAME}, found {len(robot_boxes)}")
         body = _DIRECTION_SENTENCE.sub("", text)
-        at_boxes = {m["name"].strip().lower(): parse_box(m["box"]) for m in _AT_SENTENCE.finditer(body)}
+        at_boxes = {m["name"].strip(): _parsed_box(m["box"]) for m in _AT_SENTENCE.finditer(body)}
         body = _AT_SENTENCE.sub("", body)
-        objects = []
-        for match in directions:
-            name = match["name"].strip()
-            inline = re.search(rf"{re.escape(name)}\s*(?P<box>{_BOX})", body, flags=re.IGNORECASE)
-            if inline:
-                box = parse_box(inline["box"])
-            elif name.lower() in at_boxes:
-                box = at_boxes[name.lower()]
-            else:
-                raise InstructionFormatError(f"no box for {name!r} in {text!r}")
-            objects.append(GroundedObject(name, box, normalise_direction(match["direction"])))
+        if re.search(r"[\[\]]", BOX_PATTERN.sub("", body)):
+            raise InstructionFormatError(f"brackets left unread (a box that is not four numbers?) in {text!r}")
+        mentions = _boxed_mentions(body)
+        objects = [
+            GroundedObject(*_find_box(m["name"].strip(), body, mentions, at_boxes), normalise_direction(m["direction"]))
+            for m in directions
+        ]
+        objects = list(dict.fromkeys(objects))  # a sentence an MLLM repeated adds no object
         # `to_text` ends the user's words with a full stop before its sentences; that stop is not theirs.
         instruction = re.sub(rf"\s*{_BOX}", "", body).strip().removesuffix(".").rstrip()
         if not re.search(r"\w", instruction):

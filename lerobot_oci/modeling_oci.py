@@ -16,11 +16,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import asdict
 from importlib.resources import files
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from huggingface_hub import ModelCard, ModelCardData
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
@@ -38,8 +41,10 @@ from lerobot_oci.constants import OBS_GROUNDED_BOXES, OBS_MLLM_EMBEDDING
 from lerobot_oci.encoders import ImageEncoder, TextEncoder
 from lerobot_oci.episodes import start_rollout
 from lerobot_oci.feature_reuse import CrossAttentionBlock, FeatureReuse
+from lerobot_oci.mllm_override import offer_mllm_override
 
 ACTION_IS_PAD = "action_is_pad"
+_HUB_ARGUMENTS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
 
 
 def _mlp_head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
@@ -54,6 +59,18 @@ class OCIPolicy(PreTrainedPolicy):
 
     config_class = OCIConfig
     name = "oci"
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: OCIConfig | None = None, **kwargs):
+        """LeRobot's loading; in addition, `--policy.mllm.*` flags that differ from the checkpoint's MLLM config
+        are handed to the preprocessor built next (`mllm_override.py`), which would otherwise keep the
+        checkpoint's own."""
+        if config is not None:
+            hub = {k: v for k, v in kwargs.items() if k in _HUB_ARGUMENTS}
+            saved = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
+            if isinstance(saved, OCIConfig) and asdict(saved.mllm) != asdict(config.mllm):
+                offer_mllm_override(asdict(config.mllm))
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     def __init__(self, config: OCIConfig, **kwargs) -> None:
         if not isinstance(config, OCIConfig):

@@ -29,14 +29,16 @@ from lerobot.processor import (
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES
 from transformers import AutoTokenizer
 
-from lerobot_oci.annotations import AnnotationStore, ask_backend, ensure_annotations
+from lerobot_oci.annotations import AnnotationStore, ensure_annotations
 from lerobot_oci.box_tokens import boxes_tensor
 from lerobot_oci.configuration_oci import OCIConfig
 from lerobot_oci.constants import OBS_GROUNDED_BOXES, OBS_MLLM_EMBEDDING
 from lerobot_oci.encoders import resolve_text_encoder
 from lerobot_oci.episodes import current_rollout
 from lerobot_oci.instruction import AugmentedInstruction
-from lerobot_oci.mllm import MLLMConfig, make_backend
+from lerobot_oci.mllm import MLLMConfig, make_backend, weights_identity
+from lerobot_oci.mllm.answers import ask_backend
+from lerobot_oci.mllm_override import take_mllm_override
 
 logger = logging.getLogger(__name__)
 
@@ -49,8 +51,10 @@ class InstructionAugmentationStep(ProcessorStep):
     Rollouts (no `episode_index` in the batch): the backend answers at each environment's first frame and
     the answer is reused until the next episode, which starts when the policy is reset (the rollout clock,
     see `episodes.py`), when the preprocessor is reset, or when a row's task changes. Every call is logged at
-    INFO as one `OCI augment:` line. An unusable answer falls back to the plain instruction with a warning
-    naming the episode and the running count, and the rollout goes on.
+    INFO as one `OCI augment:` line. An unusable answer (the rule is `mllm/answers.py`) falls back to the plain
+    instruction with a warning naming the episode, the reason and the running count, and the rollout goes on.
+    Built from a checkpoint whose policy got `--policy.mllm.*` flags, it runs the flags' MLLM and logs that
+    (`mllm_override.py`); the backend and weights that run are logged once as an `OCI MLLM:` line.
 
     Training batches (they carry `episode_index`): the answers come from the dataset's annotations (see
     `annotations.py`), never from the backend. With backend `none` the user's words pass through unchanged.
@@ -70,8 +74,19 @@ class InstructionAugmentationStep(ProcessorStep):
     fallbacks: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
+        override = take_mllm_override()
+        if override is not None and override != self.mllm:
+            changed = {k: v for k, v in override.items() if self.mllm.get(k) != v}
+            logger.warning("OCI MLLM: the --policy.mllm flags replace the checkpoint's MLLM settings: %s", changed)
+            self.mllm = override
         self.mllm_config = MLLMConfig(**self.mllm)
         self._backend = make_backend(self.mllm_config)
+        if self._backend.name != "none":
+            logger.info(
+                "OCI MLLM: backend '%s', weights %s%s", self._backend.name,
+                self.mllm_config.model or "(the backend's default)",
+                f" (digest {identity})" if (identity := weights_identity(self.mllm_config)) else "",
+            )  # fmt: skip
         self._store: AnnotationStore | None = None
         self._rows: list[AugmentedInstruction | None] = []
         self._rollout_seen = current_rollout()

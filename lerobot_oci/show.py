@@ -12,7 +12,6 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
@@ -22,13 +21,14 @@ from lerobot_oci.annotations import (
     AnnotationStore,
     DatasetLocation,
     annotations_dir,
-    ask_backend,
     first_frame,
     open_dataset,
 )
 from lerobot_oci.envs.kitchen.state import read_first_environment_states
+from lerobot_oci.flags import parse_flags
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
 from lerobot_oci.mllm import MLLMConfig, make_backend
+from lerobot_oci.mllm.answers import ask_backend
 
 TAKES_DRACCUS_FLAGS = True
 ROBOT_COLOUR = "#1f77b4"
@@ -91,7 +91,7 @@ def show_episode(config: ShowConfig) -> tuple[Path, str]:
 
 
 def run(args) -> int:
-    config = draccus.parse(ShowConfig, args=args.flags)
+    config = parse_flags(ShowConfig, args.flags, "show")
     try:
         out, text = show_episode(config)
     except (ValueError, FileNotFoundError) as error:

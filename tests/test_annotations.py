@@ -25,7 +25,7 @@ from lerobot_oci.cli import main as cli_main
 from lerobot_oci.data.record_kitchen import RECORDING_FILE
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.instruction import ROBOT_NAME
-from lerobot_oci.mllm import MLLMConfig, weights_identity
+from lerobot_oci.mllm import BACKENDS, MLLMConfig, weights_identity
 from lerobot_oci.mllm.sim import SimulatorBackend
 from lerobot_oci.mllm.tiny.backend import EMBEDDED_CHECKPOINT, resolve_checkpoint
 
@@ -128,3 +128,71 @@ def test_accelerate_launch_annotates_shards_into_one_complete_set(demos):
     store = AnnotationStore.load(demos, SIM)
     assert sorted(store.records) == [0, 1, 2, 3]
     assert list((demos / ANNOTATIONS_DIR).iterdir()) == [annotations_dir(demos, SIM)]
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _rewrite_embeddings(folder: Path, change) -> None:
+    path = folder / "embeddings.safetensors"
+    save_file({k: change(v) for k, v in load_file(path).items()}, path)
+
+
+def _cut_last_record(folder: Path) -> None:
+    path = folder / "annotations.jsonl"
+    path.write_text(path.read_text().rstrip("\n")[:-20])
+
+
+def _drop_first_record(folder: Path) -> None:
+    path = folder / "annotations.jsonl"
+    path.write_text("".join(path.read_text().splitlines(keepends=True)[1:]))
+
+
+def _rewrite_info(folder: Path, **changes) -> None:
+    path = folder / "info.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+BROKEN_SETS = {
+    "embeddings deleted": (lambda f: (f / "embeddings.safetensors").unlink(), "embeddings.safetensors is missing"),
+    "embeddings cut": (lambda f: _cut(f / "embeddings.safetensors"), "embeddings.safetensors cannot be read"),
+    "an embedding non-finite": (
+        lambda f: _rewrite_embeddings(f, lambda v: v * float("nan")),
+        "embeddings.safetensors has non-finite values",
+    ),
+    "embeddings of another width": (
+        lambda f: _rewrite_embeddings(f, lambda v: v[..., :7].contiguous()),
+        "embeddings.safetensors has another width",
+    ),
+    "records cut mid-line": (_cut_last_record, "annotations.jsonl:4 is not a whole annotation record"),
+    "records deleted": (lambda f: (f / "annotations.jsonl").unlink(), "annotations.jsonl is missing"),
+    "a record dropped": (_drop_first_record, "annotations.jsonl holds 3 episodes"),
+    "info.json cut": (lambda f: _cut(f / "info.json"), "info.json is not valid JSON"),
+    "info.json counts other episodes": (lambda f: _rewrite_info(f, episodes=5), "its info.json says 5"),
+}
+
+
+@pytest.mark.parametrize("damage", list(BROKEN_SETS))
+def test_a_damaged_annotation_set_is_one_line_naming_the_file_and_the_repair(demos, capsys, monkeypatch, damage):
+    """Never an answer read wrong nor zeros for a lost embedding: the store refuses with the command that makes
+    the set again, and `annotate` without `--overwrite` says so in one line and deletes nothing."""
+    from faulty_backend import FAULTS, FaultyBackend
+
+    config = MLLMConfig(backend="faulty")
+    backend = FaultyBackend(config)
+    backend.asked = len(FAULTS)  # good answers, each with an embedding
+    annotate_dataset(demos, config, backend=backend)
+    folder = annotations_dir(demos, config)
+    breaks, words = BROKEN_SETS[damage]
+    breaks(folder)
+    files = sorted(p.name for p in folder.iterdir())
+    with pytest.raises((FileNotFoundError, AnnotationMismatchError), match="--overwrite=true") as error:
+        AnnotationStore.load(demos, config)
+    assert words in str(error.value) and "\n" not in str(error.value)
+    monkeypatch.setitem(BACKENDS, "faulty", lambda: FaultyBackend)
+    capsys.readouterr()  # the first annotation's progress bar
+    assert cli_main(["annotate", f"--dataset.root={demos}", "--mllm.backend=faulty"]) == 1
+    message = capsys.readouterr().err.strip().splitlines()
+    assert len(message) == 1 and words in message[0]
+    assert sorted(p.name for p in folder.iterdir()) == files, "nothing was deleted or made"

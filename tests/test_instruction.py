@@ -124,8 +124,9 @@ _coords = st.integers(0, 1000).map(lambda v: v / 1000)
 
 @st.composite
 def _boxes(draw):
-    x0, x1 = sorted((draw(_coords), draw(_coords)))
-    y0, y1 = sorted((draw(_coords), draw(_coords)))
+    """Boxes that enclose something: the parser refuses a zero-area box as grounding nothing."""
+    x0, x1 = sorted(draw(st.lists(_coords, min_size=2, max_size=2, unique=True)))
+    y0, y1 = sorted(draw(st.lists(_coords, min_size=2, max_size=2, unique=True)))
     return (x0, y0, x1, y1)
 
 
@@ -177,6 +178,9 @@ def test_text_without_positions_is_a_plain_instruction():
             "no instruction left",
         ),
         ("", "empty"),
+        ("Open it [0.1, 0.1, 0.1, 0.3]. The it is on the left of the robotic arm [0, 0, 1, 1].", "zero area"),
+        ("Open it [0.1, 0.1, 0.3]. The it is on the left of the robotic arm [0, 0, 1, 1].", "brackets left unread"),
+        ("Open the door [0.1, 0.1, 0.2, 0.3].", "no direction sentence could be read"),
     ],
 )
 def test_parser_refuses_bad_text_with_a_clear_error(text, message):

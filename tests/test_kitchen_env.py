@@ -153,11 +153,7 @@ def test_bad_names_get_clear_errors(kwargs, message):
         FrankaKitchenEnv(**kwargs)
 
 
-def test_env_config_checks_names_and_maps_features():
-    with pytest.raises(ValueError, match="unknown Kitchen task"):
-        KitchenEnvConfig(task="kettle")
-    with pytest.raises(ValueError, match="unknown camera view"):
-        KitchenEnvConfig(camera_views="front")
+def test_env_config_maps_features():
     config = KitchenEnvConfig(task="all", camera_views="right", image_size=64)
     assert config.features_map == {
         "action": "action",

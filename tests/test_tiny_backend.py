@@ -3,7 +3,9 @@ backend, and the full OCI path offline (annotation with embeddings, feature reus
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -14,12 +16,14 @@ import numpy as np
 import pytest
 import torch
 from conftest import tiny_train_args
+from faulty_backend import FAULTS
 from lerobot.processor import create_transition
 
 from lerobot_oci.annotations import AnnotationStore
 from lerobot_oci.episodes import start_rollout
 from lerobot_oci.instruction import ROBOT_NAME, box_iou
 from lerobot_oci.mllm import MLLMConfig, make_backend
+from lerobot_oci.mllm.base import MLLMConfigurationError
 from lerobot_oci.mllm.tiny.backend import EMBEDDED_CHECKPOINT, resolve_checkpoint
 from lerobot_oci.processor_oci import InstructionAugmentationStep
 
@@ -78,19 +82,23 @@ def test_the_step_adds_the_embedding_and_logs_each_call(caplog):
     assert step.calls == 2 and sum("OCI augment:" in r.getMessage() for r in caplog.records) == 2
 
 
-def test_bad_references_are_clear_errors(tmp_path, kitchen_frame):
-    backend = make_backend(MLLMConfig(backend="tiny", model=str(tmp_path / "nowhere")))
-    with pytest.raises(FileNotFoundError, match="tiny-MLLM checkpoint"):
-        backend.augment({"left": kitchen_frame[0]}, "open the microwave door")
+def test_bad_references_stop_at_start_up_with_one_line(tmp_path):
+    with pytest.raises(MLLMConfigurationError, match="no folder of 'tiny' weights"):
+        make_backend(MLLMConfig(backend="tiny", model=str(tmp_path / "nowhere")))
+    (tmp_path / "empty").mkdir()
+    backend = make_backend(MLLMConfig(backend="tiny", model=str(tmp_path / "empty")))
+    with pytest.raises(MLLMConfigurationError, match="cannot load the tiny MLLM"):
+        backend.augment({"left": np.zeros((128, 128, 3), np.uint8)}, "open the microwave door")
 
 
-@pytest.mark.slow
-def test_oci_with_feature_reuse_trains_and_evaluates_offline_on_the_tiny_mllm(kitchen_demos, tmp_path, tiny_bert):
-    """The whole OCI path with a learned MLLM and no download: annotate (instructions and embeddings), train with
-    feature reuse, evaluate in stock lerobot-eval with the MLLM asked once per episode."""
-    demos = tmp_path / "demos"
+@pytest.fixture(scope="module")
+def tiny_oci_checkpoint(kitchen_demos, tmp_path_factory, tiny_bert) -> Path:
+    """OCI with feature reuse on the embedded tiny MLLM, trained by stock lerobot-train (2 steps) on a copy of the
+    demos, which it annotates first (instructions and embeddings)."""
+    work = tmp_path_factory.mktemp("tiny_oci")
+    demos = work / "demos"
     shutil.copytree(kitchen_demos, demos)
-    train = tmp_path / "train"
+    train = work / "train"
     args = tiny_train_args(demos, tiny_bert, train, steps=2, batch_size=4, repo_id="local/kitchen")
     args += ["--policy.augment_instruction=true", "--policy.mllm.backend=tiny", "--policy.use_feature_reuse=true",
              f"--policy.mllm_embedding_dim={WIDTH}"]  # fmt: skip
@@ -99,10 +107,63 @@ def test_oci_with_feature_reuse_trains_and_evaluates_offline_on_the_tiny_mllm(ki
     store = AnnotationStore.load(demos, MLLMConfig(backend="tiny"))
     assert len(store.records) == 4 and len(store.embeddings) == 4
     assert all(e.shape == (8, WIDTH) for e in store.embeddings.values())
-    command = [str(BIN / "lerobot-eval"), f"--policy.path={train / 'checkpoints' / 'last' / 'pretrained_model'}",
-               "--policy.device=cpu", "--env.type=kitchen", "--env.task=light_switch", "--env.image_size=32",
-               "--env.episode_length=3", "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=false",
-               f"--output_dir={tmp_path / 'eval'}"]  # fmt: skip
+    return train / "checkpoints" / "last" / "pretrained_model"
+
+
+def _eval_command(checkpoint: Path, output: Path, episodes: int, *flags: str) -> list[str]:
+    return [f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=kitchen", "--env.task=light_switch",
+            "--env.image_size=32", "--env.episode_length=2", f"--eval.n_episodes={episodes}", "--eval.batch_size=2",
+            "--eval.use_async_envs=false", f"--output_dir={output}", *flags]  # fmt: skip
+
+
+def _log_lines(result: subprocess.CompletedProcess, prefix: str) -> list[str]:
+    return [line for line in (result.stdout + result.stderr).splitlines() if prefix in line]
+
+
+@pytest.mark.slow
+def test_oci_with_feature_reuse_evaluates_offline_on_the_tiny_mllm(tiny_oci_checkpoint, tmp_path):
+    """Stock lerobot-eval asks the MLLM once per episode and says which backend and weights ran."""
+    command = [str(BIN / "lerobot-eval"), *_eval_command(tiny_oci_checkpoint, tmp_path / "eval", 2)]
     result = subprocess.run(command, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert sum("OCI augment:" in line for line in (result.stdout + result.stderr).splitlines()) == 2
+    assert len(_log_lines(result, "OCI augment:")) == 2
+    backend_lines = _log_lines(result, "OCI MLLM: backend 'tiny'")
+    assert backend_lines and "digest" in backend_lines[0], "the log names the weights that ran"
+
+
+@pytest.mark.slow
+def test_every_backend_fault_in_stock_lerobot_eval_is_a_counted_fallback(tiny_oci_checkpoint, tmp_path):
+    """A backend failing each way of `FAULTS` in turn (chosen by a --policy.mllm override of the checkpoint's):
+    the eval finishes and writes its results, each fault is one fallback of its own episode, and no
+    non-finite embedding reaches the policy nor any non-finite action the simulator."""
+    report = tmp_path / "faults.json"
+    episodes = len(FAULTS) + 1
+    command = [
+        sys.executable,
+        str(Path(__file__).with_name("faulty_backend.py")),
+        *_eval_command(tiny_oci_checkpoint, tmp_path / "eval", episodes, "--policy.mllm.backend=faulty"),
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "FAULT_REPORT": str(report)})
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == episodes
+    assert _log_lines(result, "OCI MLLM: the --policy.mllm flags replace"), "the override is said, not silent"
+    assert len(_log_lines(result, "OCI augment:")) == episodes
+    fallbacks = _log_lines(result, "OCI augment fallback:")
+    assert len(fallbacks) == len(FAULTS) and f"({len(FAULTS)} of {len(FAULTS)} episodes" in fallbacks[-1]
+    seen = json.loads(report.read_text())
+    assert seen["actions"] > 0 and seen["non_finite_actions"] == 0 and seen["non_finite_embeddings"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("flag", "words"),
+    [
+        ("--policy.mllm.backend=bogus", "unknown MLLM backend 'bogus'"),
+        ("--policy.mllm.model=/no/such/folder", "no folder of 'tiny' weights"),
+    ],
+)
+def test_a_bad_mllm_override_stops_lerobot_eval_before_any_episode(tiny_oci_checkpoint, tmp_path, flag, words):
+    command = [str(BIN / "lerobot-eval"), *_eval_command(tiny_oci_checkpoint, tmp_path / "eval", 2, flag)]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode != 0 and words in result.stderr.strip().splitlines()[-1]
+    assert not _log_lines(result, "OCI augment:"), "no episode ran"

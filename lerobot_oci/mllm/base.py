@@ -4,11 +4,28 @@ from __future__ import annotations
 
 import abc
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from lerobot_oci.instruction import AugmentedInstruction
+
+
+class MLLMConfigurationError(ValueError):
+    """The backend cannot run as configured (weights that are not there, a camera the frame lacks, a simulator
+    state the env does not send): every episode would fall back, so the run stops with this one line instead."""
+
+
+def check_weights_folder(backend: str, reference: str) -> None:
+    """Refuse, before any frame, a `--policy.mllm.model` that names a local folder that is not there (a Hub id is
+    looked up when the weights load)."""
+    path = Path(reference).expanduser()
+    if not path.is_dir() and (path.exists() or reference.startswith((".", "/", "~"))):
+        raise MLLMConfigurationError(
+            f"--policy.mllm.model={reference}: there is no folder of '{backend}' weights there; give a checkpoint "
+            "folder or a Hub repo id"
+        )
 
 
 @dataclass
@@ -92,10 +109,12 @@ class MLLMBackend(abc.ABC):
     def camera_image(self, images: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
         """The configured camera's image (or the alphabetically first camera's), with its name."""
         if not images:
-            raise ValueError(f"the MLLM backend '{self.name}' needs a camera image, but the frame has none")
+            raise MLLMConfigurationError(f"the MLLM backend '{self.name}' needs a camera image, but the frame has none")
         camera = self.config.camera or min(images)
         if camera not in images:
-            raise ValueError(f"--policy.mllm.camera={camera!r} is not among the frame's cameras {sorted(images)}")
+            raise MLLMConfigurationError(
+                f"--policy.mllm.camera={camera!r} is not among the frame's cameras {sorted(images)}"
+            )
         return camera, images[camera]
 
 

@@ -13,10 +13,10 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 from tqdm import tqdm
 
+from lerobot_oci.flags import parse_flags
 from lerobot_oci.mllm import MLLMConfig, make_backend
 from lerobot_oci.mllm.pretrained import PretrainedBackend
 from lerobot_oci.mllm.tuning import TuningSample
@@ -113,7 +113,7 @@ class FinetuneConfig:
 def run(args) -> int:
     from lerobot_oci.mllm.tuning_data import load_tuning_samples
 
-    config = draccus.parse(FinetuneConfig, args=args.flags)
+    config = parse_flags(FinetuneConfig, args.flags, "finetune-mllm")
     backend = make_backend(config.mllm)
     if not isinstance(backend, PretrainedBackend):
         print(f"finetune-mllm: '{config.mllm.backend}' has no weights to fine-tune", file=sys.stderr)

@@ -9,14 +9,13 @@ architecture (224 px, 256 image tokens) for users who assemble it from CLIP and 
 
 from __future__ import annotations
 
-import re
 from typing import Any
 
 import numpy as np
 import torch
 from transformers import CLIPVisionConfig, LlamaConfig, LlavaConfig
 
-from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError
+from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError, refers_to
 from lerobot_oci.mllm.pretrained import PretrainedBackend
 from lerobot_oci.mllm.prompts import rewrite_prompt
 from lerobot_oci.mllm.tuning import TuningSample
@@ -137,15 +136,15 @@ class LlavaBackend(PretrainedBackend):
         return text, outputs.hidden_states[-1][0]
 
     def ground(self, answer: str, instruction: str) -> AugmentedInstruction:
-        """The user's `instruction` with the answer's objects that it names (whole words, any case).
+        """The user's `instruction` with the answer's objects that it names (`refers_to`: every word of the name,
+        up to case, articles and suffixes).
 
         The model may reword the instruction; its wording is dropped and only its boxes and directions are kept.
         Objects the instruction does not name (distractors, or names the model invented) are dropped; an answer
         grounding none of the instruction's objects is unusable.
         """
         parsed = AugmentedInstruction.from_text(answer)
-        named = [rf"(?<!\w){re.escape(obj.name)}(?!\w)" for obj in parsed.objects]
-        objects = [obj for obj, name in zip(parsed.objects, named, strict=True) if re.search(name, instruction, re.I)]
+        objects = [obj for obj in parsed.objects if refers_to(obj.name, instruction)]
         if not objects:
             raise InstructionFormatError(f"the answer grounds none of the objects of {instruction!r}: {answer!r}")
         return AugmentedInstruction(instruction, objects, parsed.robot_box)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from lerobot_oci.instruction import AugmentedInstruction
-from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, pool_tokens
+from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, MLLMConfigurationError, check_weights_folder, pool_tokens
 from lerobot_oci.mllm.tuning import TuningSample
 
 
@@ -34,6 +34,7 @@ class PretrainedBackend(MLLMBackend):
         self.model: Any = None
         self.processor: Any = None
         self._embedding_dim: int | None = None
+        check_weights_folder(self.name, self.model_ref)
 
     @property
     def model_ref(self) -> str:
@@ -45,12 +46,18 @@ class PretrainedBackend(MLLMBackend):
         if self._embedding_dim is None:
             from transformers import AutoConfig
 
-            self._embedding_dim = self.hidden_size(AutoConfig.from_pretrained(self.model_ref))
+            try:
+                self._embedding_dim = self.hidden_size(AutoConfig.from_pretrained(self.model_ref))
+            except (OSError, ValueError) as error:
+                raise MLLMConfigurationError(
+                    f"cannot read the '{self.name}' config {self.model_ref}: {error}"
+                ) from None
         return self._embedding_dim
 
     @property
     def weight_bytes(self) -> int:
-        """Bytes held by the loaded model's parameters and buffers (0 when offloaded)."""
+        """Bytes held by the loaded model's parameters and buffers (0 when offloaded): what
+        `examples/benchmark_mllm.py` compares to show how much offloading frees."""
         if self.model is None:
             return 0
         tensors = [*self.model.parameters(), *self.model.buffers()]
@@ -58,7 +65,12 @@ class PretrainedBackend(MLLMBackend):
 
     def load_weights(self) -> None:
         if self.model is None:
-            self.model, self.processor = self.load(self.model_ref)
+            try:
+                self.model, self.processor = self.load(self.model_ref)
+            except (OSError, ValueError) as error:  # transformers' words for weights it cannot find or read
+                raise MLLMConfigurationError(
+                    f"cannot load the '{self.name}' weights {self.model_ref}: {error}"
+                ) from None
             self.model.to(self.config.device).eval()
 
     def on_model(self, inputs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

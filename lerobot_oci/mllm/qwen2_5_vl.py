@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction, Box, InstructionFormatError
+from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction, Box, InstructionFormatError, refers_to
 from lerobot_oci.mllm.base import MLLMConfig
 from lerobot_oci.mllm.pretrained import PretrainedBackend
 from lerobot_oci.mllm.prompts import rewrite_prompt
@@ -27,30 +27,10 @@ logger = logging.getLogger(__name__)
 
 _JSON_FENCE = re.compile(r"```(?:json)?\s*(?P<payload>.*?)```", flags=re.DOTALL)
 _ROBOT_LABELS = {ROBOT_NAME, "robot arm", "robot"}
-_SUFFIXES = ("ing", "ed", "es", "s", "e")
-
-
-def _stem(word: str) -> str:
-    """Crude stem, so "sliding cabinet" still counts as named by "slide the cabinet door"."""
-    for suffix in _SUFFIXES:
-        if word.endswith(suffix) and len(word) - len(suffix) >= 3:
-            return word[: -len(suffix)]
-    return word
-
-
-def _words(text: str) -> list[str]:
-    return re.findall(r"[a-z0-9]+", text.lower())
-
-
-def refers_to(name: str, instruction: str) -> bool:
-    """Whether the instruction names the object: every word of its name occurs there, up to a suffix."""
-    said = {_stem(word) for word in _words(instruction)}
-    words = _words(name)
-    return bool(words) and all(_stem(word) in said for word in words)
 
 
 def _same_words(a: str, b: str) -> bool:
-    return _words(a) == _words(b)
+    return re.findall(r"[a-z0-9]+", a.lower()) == re.findall(r"[a-z0-9]+", b.lower())
 
 
 class Qwen25VLBackend(PretrainedBackend):

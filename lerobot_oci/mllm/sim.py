@@ -13,7 +13,7 @@ from lerobot_oci.envs.kitchen.cameras import CAMERA_VIEWS, resolve_camera_views
 from lerobot_oci.envs.kitchen.state import KitchenSceneState
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
-from lerobot_oci.mllm.base import MLLMBackend
+from lerobot_oci.mllm.base import MLLMBackend, MLLMConfigurationError
 
 
 class SimulatorBackend(MLLMBackend):
@@ -31,11 +31,14 @@ class SimulatorBackend(MLLMBackend):
         self, images: dict[str, np.ndarray], instruction: str, environment_state: np.ndarray | None = None
     ) -> AugmentedInstruction:
         if environment_state is None:
-            raise ValueError(
+            raise MLLMConfigurationError(
                 "the sim backend reads boxes from the simulator, but this frame carries no environment_state "
                 "(the Kitchen env provides it; a dataset needs meta/first_environment_states.json)"
             )
-        state = KitchenSceneState.from_vector(environment_state)
+        try:
+            state = KitchenSceneState.from_vector(environment_state)
+        except ValueError as error:  # another env's state: the oracle cannot read this env at all
+            raise MLLMConfigurationError(f"the sim backend reads Kitchen scenes only: {error}") from None
         camera, image = self.camera_image(images)
         resolve_camera_views(camera)
         env = self._scene(image.shape[0], image.shape[1])
@@ -55,7 +58,7 @@ class SimulatorBackend(MLLMBackend):
         from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 
         if height != width:
-            raise ValueError(f"Kitchen views are square; got a {height}x{width} frame")
+            raise MLLMConfigurationError(f"Kitchen views are square; got a {height}x{width} frame")
         if self._env is None or self._env.image_size != height:
             self.offload()
             self._env = FrankaKitchenEnv(task="all", camera_views=list(CAMERA_VIEWS), image_size=height)

@@ -17,6 +17,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
 from lerobot_oci.envs.kitchen.constants import ARM_JOINTS, KITCHEN_FPS, START_NOISE
 from lerobot_oci.envs.kitchen.tasks import resolve_tasks
+from lerobot_oci.flags import FlagError, checked
 
 
 @EnvConfig.register_subclass("kitchen")
@@ -40,8 +41,17 @@ class KitchenEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        resolve_tasks(self.task)
-        views = resolve_camera_views(self.camera_views)
+        checked("env.task", resolve_tasks, self.task)
+        views = checked("env.camera_views", resolve_camera_views, self.camera_views)
+        if self.image_size < 1:
+            raise FlagError("env.image_size", f"is {self.image_size}; give the square views' size in pixels, e.g. 128")
+        for flag, value in (("layout_noise", self.layout_noise), ("start_noise", self.start_noise)):
+            if value < 0:
+                raise FlagError(f"env.{flag}", f"is {value}; a distance in metres cannot be negative (0 turns it off)")
+        if self.episode_length is not None and self.episode_length < 1:
+            raise FlagError("env.episode_length", f"is {self.episode_length}; give at least 1 step, or leave it out")
+        if self.fps < 1:
+            raise FlagError("env.fps", f"is {self.fps}; the Kitchen steps at {KITCHEN_FPS} frames per second")
         self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ARM_JOINTS,))}
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(ARM_JOINTS,))
         self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}

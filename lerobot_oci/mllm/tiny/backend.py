@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 
 from lerobot_oci.instruction import AugmentedInstruction, GroundedObject
-from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, pool_tokens
+from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, MLLMConfigurationError, check_weights_folder, pool_tokens
 from lerobot_oci.mllm.prompts import rewrite_prompt
 from lerobot_oci.mllm.tiny.inference import WEIGHTS_FILE, load_tiny_vlm, predict
 
@@ -29,14 +29,18 @@ def resolve_checkpoint(reference: str) -> Path:
     """The shipped checkpoint, a local checkpoint folder as is, else a Hub repo id fetched into the HF cache."""
     if reference == EMBEDDED_CHECKPOINT:
         return Path(str(files("lerobot_oci.mllm.tiny").joinpath("checkpoint")))
+    check_weights_folder("tiny", reference)
     path = Path(reference).expanduser()
     if path.is_dir():
         return path
-    if path.exists() or reference.startswith((".", "/", "~")):
-        raise FileNotFoundError(f"no tiny-MLLM checkpoint folder at {reference}")
     from huggingface_hub import snapshot_download
 
-    return Path(snapshot_download(reference))
+    try:
+        return Path(snapshot_download(reference))
+    except Exception as error:  # the Hub client's errors for an unknown id, no network or an empty cache
+        raise MLLMConfigurationError(
+            f"--policy.mllm.model={reference}: no tiny-MLLM checkpoint by that Hub id ({type(error).__name__})"
+        ) from None
 
 
 def weights_digest(reference: str | None) -> str:
@@ -44,7 +48,7 @@ def weights_digest(reference: str | None) -> str:
     newer shipped one, from the weights an annotation was made with."""
     weights = resolve_checkpoint(reference or EMBEDDED_CHECKPOINT) / WEIGHTS_FILE
     if not weights.is_file():
-        raise FileNotFoundError(f"{weights} is missing: not a saved tiny VLM")
+        raise MLLMConfigurationError(f"{weights} is missing: not a saved tiny VLM")
     return hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
 
 
@@ -57,6 +61,8 @@ class TinyBackend(MLLMBackend):
     def __init__(self, config: MLLMConfig):
         super().__init__(config)
         self.reference = config.model or EMBEDDED_CHECKPOINT
+        if self.reference != EMBEDDED_CHECKPOINT:
+            check_weights_folder(self.name, self.reference)
         self.model = None
         self.vocabulary = None
         self._width: int | None = None
@@ -70,7 +76,11 @@ class TinyBackend(MLLMBackend):
 
     def load_weights(self) -> None:
         if self.model is None:
-            self.model, self.vocabulary = load_tiny_vlm(resolve_checkpoint(self.reference))
+            folder = resolve_checkpoint(self.reference)
+            try:
+                self.model, self.vocabulary = load_tiny_vlm(folder)
+            except (OSError, ValueError) as error:  # a folder that holds no (or a broken) checkpoint
+                raise MLLMConfigurationError(f"cannot load the tiny MLLM from {self.reference}: {error}") from None
             self.model.eval()
 
     def offload(self) -> None:

@@ -1,0 +1,102 @@
+"""Bad flags and paths, as a user types them: each ends with one line that names the culprit and what to do,
+a non-zero exit, and nothing created or deleted. The LeRobot CLIs run in this process (their own `main`
+functions, with `sys.argv` as the shell would give it); one case also runs the real `lerobot-eval` binary."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from lerobot.scripts import lerobot_eval, lerobot_train
+
+from lerobot_oci.cli import main as oci_main
+
+BIN = Path(sys.executable).parent
+MISSING = "/no/such/dataset"
+
+
+def _lerobot(script, argv: list[str], monkeypatch) -> int:
+    monkeypatch.setattr(sys, "argv", ["lerobot", *argv])
+    try:
+        script()
+    except SystemExit as exit_:
+        return exit_.code if isinstance(exit_.code, int) else 1
+    return 0
+
+
+EVAL = ["--policy.path=/no/such/checkpoint", "--env.type=kitchen"]
+TRAIN = ["--policy.type=oci", "--dataset.repo_id=local/x", f"--dataset.root={MISSING}", "--env.type=kitchen"]
+
+# (command, argv, words the one line must hold)
+CASES = {
+    "eval: unknown task": (
+        "eval",
+        [*EVAL, "--env.task=open_fridge"],
+        "`env.task`: unknown Kitchen task(s) ['open_fridge']",
+    ),
+    "eval: empty task": ("eval", [*EVAL, "--env.task="], "`env.task`: no Kitchen task"),
+    "eval: unknown view": ("eval", [*EVAL, "--env.camera_views=top"], "`env.camera_views`: unknown camera view"),
+    "eval: zero image size": ("eval", [*EVAL, "--env.image_size=0"], "`env.image_size`: is 0; give the square views"),
+    "eval: negative layout noise": ("eval", [*EVAL, "--env.layout_noise=-0.1"], "`env.layout_noise`: is -0.1"),
+    "eval: negative start noise": ("eval", [*EVAL, "--env.start_noise=-1"], "`env.start_noise`: is -1.0"),
+    "eval: zero episode length": ("eval", [*EVAL, "--env.episode_length=0"], "`env.episode_length`: is 0"),
+    # lerobot-train's env is optional, so draccus puts the reason on a line of its own, the last one
+    "train: unknown task": ("train", [*TRAIN, "--env.task=kettle"], "`task`: unknown Kitchen task(s) ['kettle']"),
+    "annotate: no dataset there": (
+        "oci",
+        ["annotate", f"--dataset.root={MISSING}", "--mllm.backend=sim"],
+        "no LeRobot dataset there",
+    ),
+    "show: no dataset there": (
+        "oci",
+        ["show", f"--dataset.root={MISSING}", "--mllm.backend=sim"],
+        "no LeRobot dataset",
+    ),
+    "annotate: zero embedding tokens": (
+        "oci",
+        ["annotate", "--dataset.root=x", "--mllm.embedding_tokens=0"],
+        "embedding_tokens must be at least 1",
+    ),
+    "annotate: unknown dtype": (
+        "oci",
+        ["annotate", "--dataset.root=x", "--mllm.dtype=float8"],
+        "mllm.dtype is float32, bfloat16 or float16",
+    ),
+    "annotate: not a number": (
+        "oci",
+        ["annotate", "--dataset.root=x", "--mllm.embedding_tokens=many"],
+        "embedding_tokens",
+    ),
+    "annotate: unknown flag": ("oci", ["annotate", "--dataset.root=x", "--mllm.colour=red"], "colour"),
+    "annotate: backend none": ("oci", ["annotate", "--dataset.root=x", "--mllm.backend=none"], "nothing to annotate"),
+    "finetune: no tuning data flag": ("oci", ["finetune-mllm", "--out=x"], "data"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_bad_flag_is_one_line_naming_it_and_nothing_is_made(case, monkeypatch, capsys, tmp_path):
+    command, argv, words = CASES[case]
+    monkeypatch.chdir(tmp_path)  # relative paths such as `x` would land here
+    if command == "oci":
+        try:
+            status = oci_main(argv)
+        except SystemExit as exit_:
+            status = exit_.code if isinstance(exit_.code, int) else 1
+            if not isinstance(exit_.code, int):
+                print(exit_.code, file=sys.stderr)
+    else:
+        status = _lerobot(lerobot_eval.eval_main if command == "eval" else lerobot_train.train, argv, monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status != 0
+    assert err and words in err[-1], err[-5:]
+    assert not any(tmp_path.iterdir()) and not Path(MISSING).exists(), "a bad flag made a folder"
+
+
+def test_the_real_lerobot_eval_binary_says_a_bad_env_flag_in_one_line():
+    command = [str(BIN / "lerobot-eval"), *EVAL, "--env.task=open_fridge"]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("error: `env.task`: unknown Kitchen task(s)")
+    assert "Traceback" not in result.stderr
