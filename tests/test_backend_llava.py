@@ -16,6 +16,7 @@ from transformers.models.llava.modeling_llava import LlavaMultiModalProjector
 
 from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError, format_box
 from lerobot_oci.mllm import MLLMConfig, make_backend
+from lerobot_oci.mllm.base import MLLMConfigurationError
 from lerobot_oci.mllm.llava import LlavaBackend, paper_llava_config
 from lerobot_oci.mllm.prompts import referring_prompt, rewrite_prompt
 from lerobot_oci.mllm.tuning import TuningSample
@@ -161,3 +162,11 @@ def test_projector_only_tuning_and_lora_target_the_right_layers(tiny_llava):
     adapted = [name for name, module in lora.named_modules() if isinstance(module, peft.tuners.lora.LoraLayer)]
     assert len(adapted) == 2 * 4 and all(".language_model.layers." in name for name in adapted)
     assert not any("vision_tower" in name for name in adapted), "the CLIP tower stays frozen"
+
+
+def test_weights_that_are_not_there_stop_the_run_with_one_line(tmp_path):
+    with pytest.raises(MLLMConfigurationError, match="no folder of 'llava' weights"):
+        make_backend(MLLMConfig(backend="llava", model=str(tmp_path / "nowhere")))
+    backend = make_backend(MLLMConfig(backend="llava", model=str(tmp_path)))  # a folder, but no checkpoint in it
+    with pytest.raises(MLLMConfigurationError, match="cannot load the 'llava' weights"):
+        backend.load_weights()
