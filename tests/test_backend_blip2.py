@@ -18,6 +18,7 @@ from transformers import (
 )
 
 from lerobot_oci.mllm import MLLMConfig, make_backend
+from lerobot_oci.mllm.base import MLLMConfigurationError
 from lerobot_oci.mllm.blip2 import blip2_question
 from lerobot_oci.mllm.tuning import TuningSample
 
@@ -93,6 +94,8 @@ def test_blip2_alignment_layers_are_its_qformer_and_projection_and_it_refuses_tu
 
 
 def test_blip2_without_weights_fails_clearly(tmp_path):
-    backend = make_backend(MLLMConfig(backend="blip2", model=str(tmp_path / "missing")))
-    with pytest.raises(OSError):
+    with pytest.raises(MLLMConfigurationError, match="no folder of 'blip2' weights"):
+        make_backend(MLLMConfig(backend="blip2", model=str(tmp_path / "missing")))
+    backend = make_backend(MLLMConfig(backend="blip2", model=str(tmp_path)))  # a folder without a checkpoint
+    with pytest.raises(MLLMConfigurationError, match="cannot read the 'blip2' config"):
         _ = backend.embedding_dim
