@@ -88,6 +88,8 @@ class MLLMBackend(abc.ABC):
 
     def __init__(self, config: MLLMConfig):
         self.config = config
+        if config.model is not None:  # a weights folder that is not there stops the run before any frame
+            check_weights_folder(self.name, config.model)
 
     @property
     @abc.abstractmethod

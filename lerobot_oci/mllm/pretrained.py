@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from lerobot_oci.instruction import AugmentedInstruction
-from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, MLLMConfigurationError, check_weights_folder, pool_tokens
+from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, MLLMConfigurationError, pool_tokens
 from lerobot_oci.mllm.tuning import TuningSample
 
 
@@ -34,7 +34,6 @@ class PretrainedBackend(MLLMBackend):
         self.model: Any = None
         self.processor: Any = None
         self._embedding_dim: int | None = None
-        check_weights_folder(self.name, self.model_ref)
 
     @property
     def model_ref(self) -> str:

@@ -61,8 +61,6 @@ class TinyBackend(MLLMBackend):
     def __init__(self, config: MLLMConfig):
         super().__init__(config)
         self.reference = config.model or EMBEDDED_CHECKPOINT
-        if self.reference != EMBEDDED_CHECKPOINT:
-            check_weights_folder(self.name, self.reference)
         self.model = None
         self.vocabulary = None
         self._width: int | None = None
