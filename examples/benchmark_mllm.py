@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from lerobot.processor import create_transition
 
+from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.episodes import start_rollout
 from lerobot_oci.mllm import MLLMConfig
 from lerobot_oci.processor_oci import InstructionAugmentationStep
@@ -134,7 +135,9 @@ def main() -> None:
         f"the first frame = {100 * drop / kept['weight_bytes']:.0f} % of the weights (target >= 80 %)"
     )
     if args.json:
-        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "results": results}, indent=1))
+        args.json.write_text(
+            json.dumps({**provenance(), "args": vars(args) | {"json": str(args.json)}, "results": results}, indent=1)
+        )
 
 
 if __name__ == "__main__":

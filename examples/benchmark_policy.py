@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -28,9 +29,10 @@ from tqdm import trange
 import lerobot_oci
 from lerobot_oci import AugmentedInstruction, OCIConfig, OCIPolicy, make_oci_pre_post_processors
 from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.mllm import MLLMConfig
 
 VIEWS = ("left", "right")
-MLLM_WIDTH, MLLM_TOKENS = 192, 8
+MLLM_TOKENS = 8
 # Boxes like the tiny MLLM's answers on the left view: each task's object and the robotic arm.
 OBJECT_BOXES = {
     "slide_cabinet": (0.412, 0.113, 0.598, 0.377),
@@ -57,8 +59,7 @@ def _config(args: argparse.Namespace) -> OCIConfig:
         input_features=inputs,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (9,))},
         device="cpu",
-        use_feature_reuse=args.feature_reuse,
-        mllm_embedding_dim=MLLM_WIDTH,
+        use_feature_reuse=args.feature_reuse,  # on the default `tiny` MLLM's width
         cache_image_features=True,
     )
 
@@ -72,7 +73,7 @@ def _batch(config: OCIConfig, preprocessor, n: int, image_size: int, seed: int) 
     raw["task"] = [tasks[i % len(tasks)] for i in range(n)]
     batch = preprocessor(raw)
     if config.use_feature_reuse:
-        batch["observation.mllm_embedding"] = torch.randn(n, MLLM_TOKENS, MLLM_WIDTH, generator=g)
+        batch["observation.mllm_embedding"] = torch.randn(n, MLLM_TOKENS, config.mllm_embedding_dim, generator=g)
     return batch
 
 
@@ -151,7 +152,9 @@ def main() -> None:
     torch.manual_seed(0)
     config = _config(args)
     policy = OCIPolicy(config)
-    preprocessor, _ = make_oci_pre_post_processors(config)
+    # The timed instructions are augmented already: the plain pipeline only tokenises them (no MLLM call per batch).
+    plain = replace(config, augment_instruction=False, mllm=MLLMConfig(backend="none"), use_feature_reuse=False)
+    preprocessor, _ = make_oci_pre_post_processors(plain)
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     train = training_step(policy, _batch(config, preprocessor, args.batch, args.image_size, 0), args.steps, args.amp)
     act_one = select_action_ms(policy, _batch(config, preprocessor, 1, args.image_size, 1), 50, args.amp)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction, box_iou
 from lerobot_oci.mllm import MLLMConfig, make_backend
@@ -143,7 +144,8 @@ def main() -> None:
                     f"{found['truths']}"
                 )
     if args.json:
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1))
+        record = {**provenance(), "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
+        args.json.write_text(json.dumps(record, indent=1))
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
 
@@ -59,7 +60,8 @@ def main() -> None:
             f"| {row['mean_steps']:.1f} / {row['max_steps']} | {row['horizon']} |"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=2))
+    record = {**provenance(), "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
+    args.out.write_text(json.dumps(record, indent=2))
     print(f"wrote {args.out}")
 
 

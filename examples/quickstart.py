@@ -5,9 +5,9 @@ OCI with feature reuse.
 
 1. `lerobot-oci record-kitchen` writes scripted-expert demonstrations of two Kitchen tasks (left view) as a
    LeRobot dataset.
-2. `lerobot-train --policy.type=oci --policy.augment_instruction=true` with the `tiny` backend (the default
-   model, shipped in the package): the MLLM rewrites each episode's instruction from its first frame once,
-   stored with the dataset, and its embedding feeds the Feature Reuse Mechanism.
+2. `lerobot-train --policy.type=oci`, whose defaults are the method: the `tiny` MLLM (shipped in the package)
+   rewrites each episode's instruction from its first frame once, stored with the dataset, and its embedding
+   feeds the Feature Reuse Mechanism.
 3. `lerobot-eval --env.type=kitchen` runs the checkpoint; the MLLM is asked once per episode, and each
    augmented instruction is logged.
 4. `lerobot-oci show` draws the first frame of episode 0 with the tiny model's boxes and directions.
@@ -29,18 +29,25 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 TASKS = "light_switch,slide_cabinet"
 VIEW = "left"
-TINY_EMBEDDING_DIM = 192
 
 
 def run(command: list[str], log: Path | None = None) -> str:
-    """Run one CLI of the venv, echoing it; its combined output (also kept in `log`)."""
+    """Run one CLI of the venv, echoing it and streaming its output as it comes (lerobot-train's loss lines,
+    lerobot-eval's progress bar); its combined output, also kept in `log`."""
     print("$", " ".join(command), flush=True)
-    done = subprocess.run([str(BIN / command[0]), *command[1:]], capture_output=True, text=True)
-    output = done.stdout + done.stderr
+    process = subprocess.Popen([str(BIN / command[0]), *command[1:]], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    chunks = []
+    # Chunks, not lines: a progress bar redraws its line with carriage returns and would show only at its end.
+    for chunk in iter(lambda: process.stdout.read1(4096), b""):
+        sys.stdout.buffer.write(chunk)
+        sys.stdout.flush()
+        chunks.append(chunk)
+    process.wait()
+    output = b"".join(chunks).decode(errors="replace")
     if log is not None:
         log.write_text(output)
-    if done.returncode != 0:
-        sys.exit(f"{command[0]} failed:\n{output[-3000:]}")
+    if process.returncode != 0:
+        sys.exit(f"{command[0]} failed (exit status {process.returncode}); its output is above")
     return output
 
 
@@ -61,10 +68,9 @@ def main() -> None:
     run([
         "lerobot-train", "--dataset.repo_id=local/kitchen_quickstart", f"--dataset.root={demos}",
         "--policy.type=oci", "--policy.push_to_hub=false", "--policy.device=cpu",
-        "--policy.augment_instruction=true", "--policy.mllm.backend=tiny",
-        "--policy.use_feature_reuse=true", f"--policy.mllm_embedding_dim={TINY_EMBEDDING_DIM}",
         "--policy.cache_image_features=true", f"--steps={args.steps}", "--batch_size=64",
-        f"--save_freq={args.steps}", "--num_workers=1", f"--output_dir={train}", "--wandb.enable=false",
+        f"--save_freq={args.steps}", f"--log_freq={max(1, args.steps // 12)}",
+        "--num_workers=1", f"--output_dir={train}", "--wandb.enable=false",
     ], args.out / "train.log")  # fmt: skip
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
     log = run([

@@ -358,6 +358,9 @@ class AnnotateConfig:
     mllm: MLLMConfig = field(default_factory=MLLMConfig)
     overwrite: bool = False
 
+    def __post_init__(self) -> None:
+        self.mllm.resolve_backend(augments=True)
+
 
 TAKES_DRACCUS_FLAGS = True
 """`annotate` takes LeRobot-style dotted flags (`--mllm.backend=sim`), parsed by draccus, help included."""

@@ -10,7 +10,13 @@ from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.utils.constants import OBS_IMAGES
 
 from lerobot_oci.constants import EMBEDDED_IMAGE_WEIGHTS, EMBEDDED_TEXT_ENCODER
-from lerobot_oci.mllm.base import MLLMConfig
+from lerobot_oci.flags import FlagError, checked
+from lerobot_oci.mllm import MLLMConfig, has_embedding, make_backend
+
+
+def _embedding_width(mllm: MLLMConfig) -> int:
+    """The backend's embedding width, read from its config, not its weights."""
+    return make_backend(mllm).embedding_dim
 
 
 @OptimizerConfig.register_subclass("adamw_fused")
@@ -34,9 +40,16 @@ class OCIConfig(PreTrainedConfig):
     (`observation.state`, optional) and the task string, which the preprocessor augments through the
     MLLM backend and tokenises. The output is `action`, regressed in normalised units.
 
-    The defaults load only weights that PyPI packages ship (ImageNet EfficientNet-Lite0 and
-    all-MiniLM-L6-v2), so `--policy.type=oci` trains offline. Set `text_encoder=google-t5/t5-small` (or a
-    local folder) for the paper's T5-small.
+    `--policy.type=oci` alone is the paper's method: the embedded `tiny` MLLM rewrites each episode's instruction
+    once, and its embedding enters through feature reuse at the width the backend has. The plain-instruction
+    baseline is `--policy.augment_instruction=false`; each ablation is one flag too. The defaults load only
+    weights that ship inside PyPI packages (ImageNet EfficientNet-Lite0, all-MiniLM-L6-v2, the `tiny` MLLM), so
+    it trains offline. Set `text_encoder=google-t5/t5-small` (or a local folder) for the paper's T5-small.
+
+    Three settings follow the others unless given (None), and a checkpoint's `config.json` stores what they
+    became: `augment_instruction` follows `use_language`; `mllm.backend` is `tiny` with augmentation and `none`
+    without; `use_feature_reuse` is on when the backend has an embedding, and `mllm_embedding_dim` is then read
+    from the backend's config.
 
     Args:
         chunk_size: actions predicted per call (1 = the paper's single-step head).
@@ -65,7 +78,7 @@ class OCIConfig(PreTrainedConfig):
         head_hidden_dim: width of the 3-layer ReLU MLP action head.
         use_feature_reuse: inject the MLLM embedding through the Feature Reuse Mechanism. Off, the policy
             has no MLLM embedding path at all.
-        mllm_embedding_dim: width D of the MLLM embedding (used only with feature reuse).
+        mllm_embedding_dim: width D of the MLLM embedding (used only with feature reuse; None: the backend's).
         augment_instruction: rewrite the task with the MLLM backend; off gives the paper's plain baseline.
         use_absolute_position / use_relative_position: keep the boxes / the direction sentences in the
             augmented text (the paper's ablations).
@@ -110,9 +123,9 @@ class OCIConfig(PreTrainedConfig):
     dropout: float = 0.1
     temporal_ensemble_coeff: float | None = None
 
-    use_feature_reuse: bool = False
-    mllm_embedding_dim: int = 256
-    augment_instruction: bool = False
+    use_feature_reuse: bool | None = None
+    mllm_embedding_dim: int | None = None
+    augment_instruction: bool | None = None
     use_absolute_position: bool = True
     use_relative_position: bool = True
     mllm: MLLMConfig = field(default_factory=MLLMConfig)
@@ -155,18 +168,47 @@ class OCIConfig(PreTrainedConfig):
             )
         if self.finetune_last_stage and not self.freeze_image_encoder:
             raise ValueError("finetune_last_stage=true only applies to a frozen trunk (freeze_image_encoder=true)")
-        if self.augment_instruction and not self.use_language:
-            raise ValueError("augment_instruction=true rewrites an instruction that use_language=false never reads")
+        self._resolve_method_settings()
         if self.box_tokens and not self.augment_instruction:
-            raise ValueError(
-                "box_tokens=true reads the boxes of the augmented instruction; set augment_instruction=true "
-                "(and an MLLM backend that grounds objects)"
+            raise FlagError(
+                "policy.box_tokens",
+                "reads the boxes of the augmented instruction; drop --policy.augment_instruction=false (or "
+                "--policy.use_language=false)",
             )
+
+    def _resolve_method_settings(self) -> None:
+        """Fill the unset MLLM settings from the others (see the class docstring), and refuse a combination in
+        which a setting would be silently unused."""
+        if self.augment_instruction is None:
+            self.augment_instruction = self.use_language
+        elif self.augment_instruction and not self.use_language:
+            raise FlagError("policy.augment_instruction", "is true, but use_language=false never reads the instruction")
+        if not self.augment_instruction and self.mllm.backend not in (None, "none"):
+            raise FlagError(
+                "policy.mllm.backend",
+                f"is '{self.mllm.backend}', but augment_instruction=false never asks it; drop the flag for the "
+                "plain baseline, or drop --policy.augment_instruction=false for OCI",
+            )
+        self.mllm.resolve_backend(augments=self.augment_instruction)
         if self.augment_instruction and self.mllm.backend == "none":
-            raise ValueError(
-                "augment_instruction=true needs an MLLM backend, but --policy.mllm.backend is 'none' "
-                "(it passes the plain instruction through); choose a backend or set augment_instruction=false"
+            raise FlagError(
+                "policy.mllm.backend",
+                "is 'none', which passes the plain instruction through; choose a backend (e.g. tiny, sim), or "
+                "set --policy.augment_instruction=false for the plain baseline",
             )
+        if self.use_feature_reuse is False:
+            return
+        with_embedding = checked("policy.mllm.backend", has_embedding, self.mllm.backend)
+        if self.use_feature_reuse is None:
+            self.use_feature_reuse = with_embedding
+        elif not with_embedding:
+            raise FlagError(
+                "policy.use_feature_reuse",
+                f"is true, but backend '{self.mllm.backend}' answers without an embedding; use a backend that has "
+                "one (e.g. tiny), or set --policy.use_feature_reuse=false",
+            )
+        if self.use_feature_reuse and self.mllm_embedding_dim is None:
+            self.mllm_embedding_dim = checked("policy.mllm.model", _embedding_width, self.mllm)
 
     def get_optimizer_preset(self) -> FusedAdamWConfig:
         return FusedAdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)

@@ -253,7 +253,7 @@ def make_oci_pre_post_processors(
     never runs the MLLM per batch.
     """
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    mllm = config.mllm if config.augment_instruction else MLLMConfig()
+    mllm = config.mllm if config.augment_instruction else MLLMConfig(backend="none")
     dataset_meta = dataset_meta or getattr(config, "_runtime_dataset_meta", None)
     annotations_root = None
     if mllm.backend != "none" and dataset_meta is not None:

@@ -44,6 +44,9 @@ class ShowConfig:
     episode: int = 0
     out: str = "oci_first_frame.png"
 
+    def __post_init__(self) -> None:
+        self.mllm.resolve_backend(augments=True)
+
 
 def draw_augmented_frame(image: np.ndarray, augmented: AugmentedInstruction, text: str, out: str | Path) -> Path:
     """Draw the boxes (robot in blue) with 'name (direction)' labels on `image`, `text` wrapped under it."""

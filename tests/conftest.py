@@ -76,9 +76,11 @@ def features(image_size: int = 32) -> tuple[dict[str, PolicyFeature], dict[str, 
 
 
 def tiny_config_kwargs(text_encoder: Path, image_size: int = 32) -> dict:
-    """An OCIConfig small enough for CPU tests, with real architectures and random image weights."""
+    """An OCIConfig small enough for CPU tests, with real architectures and random image weights: the plain
+    baseline, so that a test of the method turns augmentation on (and names its backend) itself."""
     inputs, outputs = features(image_size)
     return dict(
+        augment_instruction=False,
         input_features=inputs,
         output_features=outputs,
         device="cpu",
@@ -136,14 +138,26 @@ def make_lerobot_dataset(root: Path, n_episodes: int = 3, n_frames: int = 6, ima
     return dataset
 
 
+PLAIN_INSTRUCTION = ("--policy.augment_instruction=false",)
+"""The plain baseline's one flag: `--policy.type=oci` alone is the method, which annotates the dataset it trains on."""
+
+
 def tiny_train_args(
-    root: Path, text_encoder: Path, output: Path, steps: int, batch_size: int, repo_id: str = "local/oci_tiny"
+    root: Path,
+    text_encoder: Path,
+    output: Path,
+    steps: int,
+    batch_size: int,
+    repo_id: str = "local/oci_tiny",
+    method: tuple[str, ...] = PLAIN_INSTRUCTION,
 ) -> list[str]:
-    """`lerobot-train` arguments for a tiny OCI (real architectures, random image weights) on `root`."""
+    """`lerobot-train` arguments for a tiny OCI (real architectures, random image weights) on `root`; `method` are
+    the flags that choose the variant (`()`: the defaults, OCI on the embedded `tiny` MLLM)."""
     return [
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
         "--policy.type=oci",
+        *method,
         f"--policy.text_encoder={text_encoder}",
         "--policy.image_encoder=resnet18",
         "--policy.image_encoder_weights=null",

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
 from lerobot_oci.benchmark.command import check_budget
+from lerobot_oci.benchmark.provenance import command_line
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan
 from lerobot_oci.benchmark.sensitivity import box_offset, shift_boxes
@@ -80,6 +82,41 @@ def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_mov
     assert len(budget.tasks) * budget.eval_episodes * len(budget.seeds) >= 300, "episodes per row and column"
     assert {c.seed for c in cells[: len(cells) // 3]} == {0}, "a run cut short has whole seeds"
     assert [c.row for c in cells[:2]] == ["plain", "oci[tiny]"] and cells[0].column == "moved/25", "the first pair"
+
+
+@pytest.mark.parametrize(
+    ("variant", "backend", "expected"),
+    [
+        ("plain", None, (False, "none", False, True, True)),
+        ("r3m", None, (False, "none", False, True, True)),
+        ("oci", "tiny", (True, "tiny", True, True, True)),
+        ("oci_no_abs", "tiny", (True, "tiny", True, False, True)),
+        ("oci_no_rel", "tiny", (True, "tiny", True, True, False)),
+        ("oci_no_fr", "tiny", (True, "tiny", False, True, True)),
+        ("oci_no_fr", "sim", (True, "sim", False, True, True)),
+    ],
+)
+def test_a_variants_train_command_gives_the_policy_its_name_says(variant, backend, expected):
+    """(augment, backend, feature reuse, absolute boxes, directions) of the policy lerobot-train would build."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from lerobot_oci.benchmark.cells import train_command
+
+    cell = Cell(variant, backend, "moved", "left", 25, 0)
+    command = train_command(cell, BUDGETS["standard"], Path("/data"), Path("/out"), "cpu", 10)
+    policy = draccus.parse(TrainPipelineConfig, args=command[1:]).policy
+    settings = (policy.augment_instruction, policy.mllm.backend, policy.use_feature_reuse)
+    assert (*settings, policy.use_absolute_position, policy.use_relative_position) == expected
+
+
+def test_a_record_names_its_command_as_a_person_would_type_it_again():
+    assert command_line(["/x/.venv/bin/lerobot-oci", "benchmark", "--budget", "quick"]) == (
+        "lerobot-oci benchmark --budget quick"
+    )
+    script = ["examples/kitchen_expert.py", "--seeds", "50"]
+    assert command_line(script) == "python examples/kitchen_expert.py --seeds 50"
+    assert command_line(["-c", "--out", "a b"]) == "python -c --out 'a b'"
 
 
 def test_the_steps_rule_trains_every_cell_the_same_number_of_epochs():
@@ -164,14 +201,15 @@ def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():
 @pytest.mark.slow
 def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     """Two tasks, one demonstration each, 32 px, two training steps, one episode per task: every cell through
-    `lerobot-train` and `lerobot-eval`, BLIP-2 skipped for want of weights, then a rerun that trains nothing."""
+    `lerobot-train` and `lerobot-eval`, BLIP-2 skipped for want of weights, then a rerun that trains nothing.
+    A row restricted to no column (`only`) gets no cell, which also keeps the test to three cells."""
     out, records = tmp_path / "bench", tmp_path / "records"
-    result = benchmark(_budget(), out, workers=2, cells=records)
+    budget = _budget(only=(("oci_no_fr[tiny]", ()),))
+    result = benchmark(budget, out, workers=2, cells=records)
     keys = {cell["key"] for cell in result["cells"]}
     assert keys == {
         "plain-none-fixed-left-1demos-seed0",
         "oci-tiny-fixed-left-1demos-seed0",
-        "oci_no_fr-tiny-fixed-left-1demos-seed0",
         "oci_no_fr-sim-fixed-left-1demos-seed0",
     }
     assert "blip2-blip2-fixed-left-1demos-seed0" in result["skipped"]
@@ -208,7 +246,7 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
 
     before = {p.name: p.stat().st_mtime_ns for p in records.iterdir()}
     assert not (out / "cells").exists(), "the records live where --cells says"
-    benchmark(_budget(), out, workers=2, measure=False, cells=records)
+    benchmark(budget, out, workers=2, measure=False, cells=records)
     assert {p.name: p.stat().st_mtime_ns for p in records.iterdir()} == before, "finished cells are skipped"
 
 

@@ -64,7 +64,8 @@ def test_the_instruction_step_puts_the_answers_boxes_in_the_batch():
 def test_a_policy_with_box_tokens_acts_on_the_numbers(tiny_t5):
     torch.manual_seed(0)
     kwargs = tiny_config_kwargs(tiny_t5)
-    policy = OCIPolicy(OCIConfig(**kwargs, augment_instruction=True, mllm=MLLMConfig(backend="sim"), box_tokens=True))
+    sim_boxes = {**kwargs, "augment_instruction": True, "mllm": MLLMConfig(backend="sim")}
+    policy = OCIPolicy(OCIConfig(**sim_boxes, box_tokens=True))
     # The same images, state and tokens as the augmented step would give, from the plain pipeline's tokenizer.
     plain_preprocessor, _ = make_oci_pre_post_processors(OCIConfig(**kwargs))
     tokenised = plain_preprocessor(raw_batch(batch_size=1, tasks=["pick up the cube"]))
@@ -80,5 +81,3 @@ def test_a_policy_with_box_tokens_acts_on_the_numbers(tiny_t5):
     assert policy.box_tokens.proj.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match=r"box_tokens=true needs .observation\.grounded_boxes."):
         policy.predict_action_chunk(tokenised)
-    with pytest.raises(ValueError, match="set augment_instruction=true"):
-        OCIConfig(**kwargs, box_tokens=True)

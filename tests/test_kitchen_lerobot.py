@@ -106,8 +106,9 @@ def test_sim_augmented_policy_asks_the_mllm_once_per_episode_in_stock_lerobot_ev
     demos = tmp_path / "demos"
     shutil.copytree(kitchen_demos, demos)
     train = tmp_path / "train"
-    args = tiny_train_args(demos, tiny_bert, train, steps=2, batch_size=4, repo_id="local/kitchen")
-    args += ["--policy.augment_instruction=true", "--policy.mllm.backend=sim"]
+    args = tiny_train_args(
+        demos, tiny_bert, train, steps=2, batch_size=4, repo_id="local/kitchen", method=("--policy.mllm.backend=sim",)
+    )
     trained = subprocess.run([str(BIN / "lerobot-train"), *args], capture_output=True, text=True)
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert (demos / ANNOTATIONS_DIR / "sim" / "info.json").exists()

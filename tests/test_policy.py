@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
 from types import SimpleNamespace
 
 import draccus
 import pytest
 import torch
 from conftest import CAMERAS, features, raw_batch, tiny_config_kwargs
+from lerobot.configs import PreTrainedConfig
 from lerobot.optim import OptimizerConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
@@ -18,6 +21,8 @@ from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
+from lerobot_oci.flags import FlagError
+from lerobot_oci.mllm import MLLMConfig
 
 STATS = {
     "observation.state": {"mean": torch.full((9,), 0.5), "std": torch.full((9,), 2.0)},
@@ -25,11 +30,26 @@ STATS = {
 }
 
 
+TINY_MLLM = {"augment_instruction": True, "mllm": MLLMConfig(backend="tiny")}
+"""The method's settings on the embedded tiny MLLM (feature reuse follows: the backend has an embedding)."""
+TINY_CONFIG = Path(str(files("lerobot_oci.mllm.tiny"))) / "checkpoint" / "config.json"
+TINY_WIDTH = json.loads(TINY_CONFIG.read_text())["d_model"]
+"""The shipped checkpoint's width, from its own config file."""
+
+
 def _policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object, object]:
     torch.manual_seed(0)
     config = OCIConfig(**{**tiny_config_kwargs(tiny_t5), **overrides})
     preprocessor, postprocessor = make_oci_pre_post_processors(config, STATS)
     return OCIPolicy(config), preprocessor, postprocessor
+
+
+def _feature_reuse_policy(tiny_t5) -> tuple[OCIPolicy, object]:
+    """OCI with feature reuse, and the plain pipeline's preprocessor: the same tokens and images, and no MLLM
+    call, so each test hands the policy the embedding it wants."""
+    policy, _, _ = _policy(tiny_t5, **TINY_MLLM)
+    _, plain, _ = _policy(tiny_t5)
+    return policy, plain
 
 
 def _actions(policy, preprocessor, postprocessor, batch) -> torch.Tensor:
@@ -77,13 +97,13 @@ def test_text_encoder_runs_once_per_episode(tiny_t5):
 def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5):
     """The policy cuts the batch's all-padding tail of instruction tokens; a row alone (cut short) and beside
     a row that fills the token budget (not cut at all) must get the same action."""
-    policy, preprocessor, _ = _policy(tiny_t5, use_feature_reuse=True, mllm_embedding_dim=16)
+    policy, preprocessor = _feature_reuse_policy(tiny_t5)
     short, long = "open the microwave", " ".join(["slide the cabinet door"] * 20)
     alone = preprocessor(raw_batch(batch_size=1, tasks=[short]))
     paired = preprocessor(raw_batch(batch_size=1, tasks=[long]))
     assert paired["observation.language.attention_mask"].all(), "the long row fills the 48-token budget"
     assert alone["observation.language.attention_mask"].sum() < 16, "the short row leaves most of it padding"
-    embedding = torch.randn(1, 3, 16)
+    embedding = torch.randn(1, 3, TINY_WIDTH)
     together = {key: torch.cat([alone[key], paired[key]]) for key in alone if isinstance(alone[key], torch.Tensor)}
     by_itself = policy.predict_action_chunk({**alone, OBS_MLLM_EMBEDDING: embedding})
     beside_the_long_row = policy.predict_action_chunk({**together, OBS_MLLM_EMBEDDING: embedding.repeat(2, 1, 1)})
@@ -91,17 +111,17 @@ def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5):
 
 
 def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
-    policy, preprocessor, _ = _policy(tiny_t5, use_feature_reuse=True, mllm_embedding_dim=16)
+    policy, preprocessor = _feature_reuse_policy(tiny_t5)
     batch = preprocessor(raw_batch())
-    first = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.zeros(2, 16)})
-    second = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 3, 16)})
+    first = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.zeros(2, TINY_WIDTH)})
+    second = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 3, TINY_WIDTH)})
     assert not torch.allclose(first, second)
-    loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 16)})
+    loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, TINY_WIDTH)})
     loss.backward()
     assert policy.feature_reuse.ln_mlp.net[1].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match=re.escape("use_feature_reuse=true needs 'observation.mllm_embedding'")):
         policy.forward(batch)
-    with pytest.raises(ValueError, match="has width 8, the policy was built for mllm_embedding_dim=16"):
+    with pytest.raises(ValueError, match=f"has width 8, the policy was built for mllm_embedding_dim={TINY_WIDTH}"):
         policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 8)})
 
 
@@ -189,10 +209,56 @@ def test_the_optimizer_preset_is_fused_adamw_and_survives_a_train_config_round_t
     assert optimizer.defaults["lr"] == 1e-4 and optimizer.defaults["weight_decay"] == 1e-4
 
 
+def test_the_defaults_are_the_method_and_each_variant_is_one_flag(tiny_t5):
+    kwargs = tiny_config_kwargs(tiny_t5)
+    del kwargs["augment_instruction"]  # the helper's plain baseline: here, what no flag gives
+
+    def settings(**flags) -> tuple:
+        config = OCIConfig(**kwargs, **flags)
+        return config.augment_instruction, config.mllm.backend, config.use_feature_reuse, config.mllm_embedding_dim
+
+    assert settings() == (True, "tiny", True, TINY_WIDTH)  # OCI: the embedded MLLM, its embedding reused
+    assert settings(augment_instruction=False) == (False, "none", False, None)  # the paper's plain baseline
+    assert settings(use_feature_reuse=False) == (True, "tiny", False, None)  # OCI w/o feature reuse
+    assert settings(mllm=MLLMConfig(backend="sim")) == (True, "sim", False, None)  # oracle boxes, no embedding
+    assert settings(use_language=False) == (False, "none", False, None)  # R3M-style: no instruction at all
+    assert settings(mllm_embedding_dim=64) == (True, "tiny", True, 64)  # a width given is kept
+
+
+def test_a_setting_that_would_be_silently_unused_is_refused_in_one_line(tiny_t5):
+    kwargs = tiny_config_kwargs(tiny_t5)
+    del kwargs["augment_instruction"]
+    refusals = [
+        ({"augment_instruction": False, "mllm": MLLMConfig(backend="tiny")}, "policy.mllm", "never asks it"),
+        ({"mllm": MLLMConfig(backend="none")}, "policy.mllm.backend", "passes the plain instruction through"),
+        ({"mllm": MLLMConfig(backend="sim"), "use_feature_reuse": True}, "policy.use_feature_reuse", "without an"),
+        ({"use_language": False, "augment_instruction": True}, "policy.augment_instruction", "never reads"),
+        ({"mllm": MLLMConfig(backend="bogus")}, "policy.mllm.backend", "unknown MLLM backend 'bogus'"),
+        ({"augment_instruction": False, "box_tokens": True}, "policy.box_tokens", "augmented instruction"),
+    ]
+    for flags, flag, reason in refusals:
+        with pytest.raises(FlagError) as refused:
+            OCIConfig(**kwargs, **flags)
+        message = str(refused.value)
+        assert flag in message and reason in message and "\n" not in message, (flags, message)
+
+
+def test_a_checkpoint_saved_before_the_method_defaults_loads_as_it_was_trained(tiny_t5, tmp_path):
+    """Older `config.json` files state every setting (plain text, no feature reuse, width 256): loading them
+    must not fill anything in from today's defaults."""
+    config = OCIConfig(**tiny_config_kwargs(tiny_t5))
+    config._save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    saved.update(augment_instruction=False, use_feature_reuse=False, mllm_embedding_dim=256)
+    saved["mllm"]["backend"] = "none"
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    loaded = PreTrainedConfig.from_pretrained(tmp_path)
+    assert (loaded.augment_instruction, loaded.mllm.backend, loaded.use_feature_reuse) == (False, "none", False)
+    assert loaded.mllm_embedding_dim == 256
+
+
 def test_config_rejects_inconsistent_settings(tiny_t5):
     kwargs = tiny_config_kwargs(tiny_t5)
-    with pytest.raises(ValueError, match="augment_instruction=true needs an MLLM backend"):
-        OCIConfig(**kwargs, augment_instruction=True)
     with pytest.raises(ValueError, match="n_action_steps"):
         OCIConfig(**{**kwargs, "chunk_size": 2}, n_action_steps=3)
     with pytest.raises(ValueError, match="divisible"):
@@ -202,7 +268,7 @@ def test_config_rejects_inconsistent_settings(tiny_t5):
 
 
 def test_model_card_describes_the_oci_checkpoint(tiny_t5):
-    policy, _, _ = _policy(tiny_t5, use_feature_reuse=True, repo_id="me/oci_kitchen")
+    policy, _, _ = _policy(tiny_t5, **TINY_MLLM, repo_id="me/oci_kitchen")
     card = policy.generate_model_card("me/kitchen", "oci", None, ["franka"]).content
     assert "# OCI policy: me/oci_kitchen" in card
     assert "| feature reuse | True |" in card
@@ -232,7 +298,7 @@ def test_model_card_shows_the_training_run_and_the_dataset(tiny_t5):
 def test_backends_that_look_at_the_frame_get_each_samples_images(tiny_t5, monkeypatch):
     """The instruction step hands a backend every camera of its own sample, as HWC uint8."""
     from lerobot_oci.instruction import AugmentedInstruction
-    from lerobot_oci.mllm import BACKENDS, MLLMConfig
+    from lerobot_oci.mllm import BACKENDS
     from lerobot_oci.mllm.none import PlainInstructionBackend
 
     seen = []

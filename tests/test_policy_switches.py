@@ -40,8 +40,6 @@ def test_without_language_the_instruction_changes_nothing(tiny_t5):
     first = policy.predict_action_chunk(preprocessor(raw_batch(tasks=["open the microwave", "slide the door"])))
     second = policy.predict_action_chunk(preprocessor(raw_batch(tasks=["turn the knob", "flip the switch"])))
     torch.testing.assert_close(first, second, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="use_language=false never reads"):
-        OCIConfig(**tiny_config_kwargs(tiny_t5), use_language=False, augment_instruction=True, mllm={"backend": "sim"})
 
 
 def test_feature_cache_gives_the_same_loss_and_skips_the_trunk(tiny_t5):

@@ -93,24 +93,27 @@ def test_bad_references_stop_at_start_up_with_one_line(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_oci_checkpoint(kitchen_demos, tmp_path_factory, tiny_bert) -> Path:
-    """OCI with feature reuse on the embedded tiny MLLM, trained by stock lerobot-train (2 steps) on a copy of the
-    demos, which it annotates first (instructions and embeddings)."""
+    """`--policy.type=oci` with no method flag, trained by stock lerobot-train (2 steps) on a copy of the demos: the
+    method, i.e. the embedded tiny MLLM rewrites (and annotates first, instructions and embeddings) and feature
+    reuse reads its embedding at the width the backend has."""
     work = tmp_path_factory.mktemp("tiny_oci")
     demos = work / "demos"
     shutil.copytree(kitchen_demos, demos)
     train = work / "train"
-    args = tiny_train_args(demos, tiny_bert, train, steps=2, batch_size=4, repo_id="local/kitchen")
-    args += ["--policy.augment_instruction=true", "--policy.mllm.backend=tiny", "--policy.use_feature_reuse=true",
-             f"--policy.mllm_embedding_dim={WIDTH}"]  # fmt: skip
+    args = tiny_train_args(demos, tiny_bert, train, steps=2, batch_size=4, repo_id="local/kitchen", method=())
     trained = subprocess.run([str(BIN / "lerobot-train"), *args], capture_output=True, text=True)
     assert trained.returncode == 0, trained.stderr[-3000:]
     store = AnnotationStore.load(demos, MLLMConfig(backend="tiny"))
     assert len(store.records) == 4 and len(store.embeddings) == 4
     assert all(e.shape == (8, WIDTH) for e in store.embeddings.values())
-    return train / "checkpoints" / "last" / "pretrained_model"
+    checkpoint = train / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert saved["augment_instruction"] is True and saved["mllm"]["backend"] == "tiny"
+    assert saved["use_feature_reuse"] is True and saved["mllm_embedding_dim"] == WIDTH
+    return checkpoint
 
 
-def _eval_command(checkpoint: Path, output: Path, episodes: int, *flags: str) -> list[str]:
+def _eval_command(checkpoint: Path | str, output: Path, episodes: int, *flags: str) -> list[str]:
     return [f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=kitchen", "--env.task=light_switch",
             "--env.image_size=32", "--env.episode_length=2", f"--eval.n_episodes={episodes}", "--eval.batch_size=2",
             "--eval.use_async_envs=false", f"--output_dir={output}", *flags]  # fmt: skip
@@ -121,11 +124,22 @@ def _log_lines(result: subprocess.CompletedProcess, prefix: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_oci_with_feature_reuse_evaluates_offline_on_the_tiny_mllm(tiny_oci_checkpoint, tmp_path):
-    """Stock lerobot-eval asks the MLLM once per episode and says which backend and weights ran."""
-    command = [str(BIN / "lerobot-eval"), *_eval_command(tiny_oci_checkpoint, tmp_path / "eval", 2)]
-    result = subprocess.run(command, capture_output=True, text=True)
+def test_oci_pulled_by_repo_id_evaluates_offline_on_the_tiny_mllm(tiny_oci_checkpoint, tmp_path):
+    """`lerobot-eval --policy.path=<org>/<name>`: LeRobot's own Hub code finds the checkpoint and its processors in
+    a Hugging Face cache (as `push_to_hub` then a download on another machine leave it), offline; the tiny
+    backend's weights resolve from the package as they would anywhere; the MLLM is asked once per episode and
+    the log says which backend and weights ran."""
+    repo_id, revision = "oci-tests/tiny-kitchen", "0123456789abcdef0123456789abcdef01234567"
+    cached = tmp_path / "hf_home" / "hub" / f"models--{repo_id.replace('/', '--')}"
+    shutil.copytree(tiny_oci_checkpoint, cached / "snapshots" / revision)
+    (cached / "refs").mkdir()
+    (cached / "refs" / "main").write_text(revision)
+    env = {key: value for key, value in os.environ.items() if not key.startswith("HF_")}
+    env |= {"HF_HOME": str(tmp_path / "hf_home"), "HF_HUB_OFFLINE": "1"}
+    command = [str(BIN / "lerobot-eval"), *_eval_command(repo_id, tmp_path / "eval", 2)]
+    result = subprocess.run(command, capture_output=True, text=True, env=env)
     assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "eval" / "eval_info.json").is_file()
     assert len(_log_lines(result, "OCI augment:")) == 2
     backend_lines = _log_lines(result, "OCI MLLM: backend 'tiny'")
     assert backend_lines and "digest" in backend_lines[0], "the log names the weights that ran"

@@ -49,9 +49,7 @@ def training_episodes(cell: Cell, budget: Budget) -> list[int]:
     return list(range(cell.demos * len(budget.tasks)))
 
 
-def train_command(
-    cell: Cell, budget: Budget, data_root: Path, output: Path, embedding_dim: int | None, device: str, steps: int
-) -> list[str]:
+def train_command(cell: Cell, budget: Budget, data_root: Path, output: Path, device: str, steps: int) -> list[str]:
     """`lerobot-train` on the cell's demonstrations for `steps` steps (the budget's steps rule)."""
     episodes = ",".join(map(str, training_episodes(cell, budget)))
     return [
@@ -62,7 +60,7 @@ def train_command(
         "--policy.type=oci",
         "--policy.push_to_hub=false",
         f"--policy.device={device}",
-        *VARIANTS[cell.variant].policy_flags(cell.backend, embedding_dim),
+        *VARIANTS[cell.variant].policy_flags(cell.backend),
         *budget.train_flags,
         f"--steps={steps}",
         f"--batch_size={budget.batch_size}",

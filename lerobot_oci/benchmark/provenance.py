@@ -1,10 +1,11 @@
 """Where a result came from: the commit and whether the tree was dirty, the versions, the machine and the
-exact command, written into every benchmark record."""
+exact command, written into every benchmark record and every JSON result under `examples/results/`."""
 
 from __future__ import annotations
 
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from importlib.metadata import PackageNotFoundError, version
@@ -26,8 +27,19 @@ def provenance() -> dict:
         **git,
         "versions": {name: _version(name) for name in packages} | {"python": platform.python_version()},
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
-        "command": " ".join(sys.argv),
+        "command": command_line(sys.argv),
     }
+
+
+def command_line(argv: list[str]) -> str:
+    """The command as a person would type it again: an installed CLI by its name (`lerobot-oci benchmark ...`,
+    not the venv's full path), a script as `python <path>`, and `python -c` said as such."""
+    program, *args = argv
+    if program == "-c":
+        return shlex.join(["python", "-c", *args])
+    if program.endswith(".py"):
+        return shlex.join(["python", program, *args])
+    return shlex.join([Path(program).name, *args])
 
 
 def _version(name: str) -> str | None:

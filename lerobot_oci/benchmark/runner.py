@@ -64,7 +64,6 @@ class Layout:
 class BackendInfo:
     """What the cells need to know of a backend once it has annotated the datasets."""
 
-    embedding_dim: int | None = None
     unavailable: str | None = None
     flags: list[str] = field(default_factory=list)
 
@@ -128,7 +127,6 @@ def prepare_backends(budget: Budget, layout: Layout, models: dict[str, str]) -> 
         info = BackendInfo(flags=[f"--policy.mllm.model={models[name]}"] if name in models else [])
         try:
             backend = make_backend(config)
-            info.embedding_dim = backend.embedding_dim
             for kitchen_layout in budget.layouts:
                 for view in budget.views:
                     annotate_dataset(layout.data(kitchen_layout, view), config, backend=backend)
@@ -167,9 +165,8 @@ def run_cell(
         shutil.rmtree(run)
     run.mkdir(parents=True)
     data = layout.data(cell.layout, cell.view)
-    embedding_dim = backend.embedding_dim if backend else None
     steps = budget.training_steps(frames_in(data, training_episodes(cell, budget)))
-    train = train_command(cell, budget, data, run / "train", embedding_dim, device, steps)
+    train = train_command(cell, budget, data, run / "train", device, steps)
     train += backend.flags if backend else []
     start = time.monotonic()
     train_log = _run_logged(train, run / "train.log", threads)

@@ -28,12 +28,16 @@ class Variant:
     """Whether the frozen trunk's features can be memoised (not with random shifts)."""
     notes: str = ""
 
-    def policy_flags(self, backend: str | None, embedding_dim: int | None) -> list[str]:
+    def policy_flags(self, backend: str | None) -> list[str]:
+        """What sets this variant apart from `--policy.type=oci`'s defaults (the method on the `tiny` MLLM, with
+        feature reuse at the backend's width)."""
         flags = list(self.flags)
-        if self.uses_mllm:
-            flags += ["--policy.augment_instruction=true", f"--policy.mllm.backend={backend}"]
-        if self.feature_reuse:
-            flags += ["--policy.use_feature_reuse=true", f"--policy.mllm_embedding_dim={embedding_dim}"]
+        if not self.uses_mllm:
+            flags.append("--policy.augment_instruction=false")
+        else:
+            flags.append(f"--policy.mllm.backend={backend}")
+            if not self.feature_reuse:
+                flags.append("--policy.use_feature_reuse=false")
         if self.caches_trunk:
             flags.append("--policy.cache_image_features=true")
         return flags

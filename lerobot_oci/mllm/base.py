@@ -11,6 +11,10 @@ import torch
 
 from lerobot_oci.instruction import AugmentedInstruction
 
+DEFAULT_BACKEND = "tiny"
+"""The backend an unset `--policy.mllm.backend` means: the project's own position-aware VLM, shipped inside the
+package, so the method runs offline with no flag."""
+
 
 class MLLMConfigurationError(ValueError):
     """The backend cannot run as configured (weights that are not there, a camera the frame lacks, a simulator
@@ -33,8 +37,9 @@ class MLLMConfig:
     """Which backend rewrites the instruction (`--policy.mllm.backend=...`) and how it is run.
 
     Args:
-        backend: `none` passes the user's instruction through unchanged (no embedding); `sim` reads the
-            boxes from the simulator's scene state (no embedding; Kitchen only).
+        backend: None (unset) is the method's default where an instruction is augmented, the embedded
+            `tiny` model (`resolve_backend`); `none` passes the user's instruction through unchanged (no
+            embedding); `sim` reads the boxes from the simulator's scene state (no embedding; Kitchen only).
         model: Hub repo id or local folder of a learned backend's weights (None: the backend's default).
         camera: the camera the MLLM looks at, as named in `observation.images.<camera>` (None: the first name
             in alphabetical order, so annotation and rollout agree).
@@ -47,7 +52,7 @@ class MLLMConfig:
             is augmented; they are loaded again at the next episode's first frame.
     """
 
-    backend: str = "none"
+    backend: str | None = None
     model: str | None = None
     camera: str | None = None
     embedding_tokens: int = 8
@@ -61,6 +66,11 @@ class MLLMConfig:
             raise ValueError(f"embedding_tokens must be at least 1, got {self.embedding_tokens}")
         if self.dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"mllm.dtype is float32, bfloat16 or float16, not {self.dtype!r}")
+
+    def resolve_backend(self, augments: bool) -> None:
+        """Fill an unset backend: the embedded `tiny` model where the instruction is augmented, else `none`."""
+        if self.backend is None:
+            self.backend = DEFAULT_BACKEND if augments else "none"
 
     @property
     def torch_dtype(self) -> torch.dtype:

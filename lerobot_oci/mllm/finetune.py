@@ -109,6 +109,9 @@ class FinetuneConfig:
     settings: FinetuneSettings = field(default_factory=FinetuneSettings)
     kinds: str = "referring,rewrite"
 
+    def __post_init__(self) -> None:
+        self.mllm.resolve_backend(augments=True)
+
 
 def run(args) -> int:
     from lerobot_oci.mllm.tuning_data import load_tuning_samples
@@ -116,7 +119,11 @@ def run(args) -> int:
     config = parse_flags(FinetuneConfig, args.flags, "finetune-mllm")
     backend = make_backend(config.mllm)
     if not isinstance(backend, PretrainedBackend):
-        print(f"finetune-mllm: '{config.mllm.backend}' has no weights to fine-tune", file=sys.stderr)
+        print(
+            f"finetune-mllm: --mllm.backend={config.mllm.backend} is not a transformers backend; choose one "
+            "(llava, qwen2_5_vl, florence2, blip2) with --mllm.backend (`tiny` is trained by `lerobot-oci train-mllm`)",
+            file=sys.stderr,
+        )
         return 1
     kinds = tuple(k.strip() for k in config.kinds.split(",") if k.strip())
     report = finetune(backend, load_tuning_samples(config.data, kinds), config.out, config.settings)

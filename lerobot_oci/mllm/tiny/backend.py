@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gc
 import hashlib
+from collections.abc import Callable
 from importlib.resources import files
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from PIL import Image
 from lerobot_oci.instruction import AugmentedInstruction, GroundedObject
 from lerobot_oci.mllm.base import MLLMBackend, MLLMConfig, MLLMConfigurationError, check_weights_folder, pool_tokens
 from lerobot_oci.mllm.prompts import rewrite_prompt
-from lerobot_oci.mllm.tiny.inference import WEIGHTS_FILE, load_tiny_vlm, predict
+from lerobot_oci.mllm.tiny.inference import WEIGHTS_FILE, load_tiny_config, load_tiny_vlm, predict
 
 EMBEDDED_CHECKPOINT = "embedded"
 """`--policy.mllm.model=embedded` (the default): the checkpoint `train-mllm` made that ships inside the package."""
@@ -67,19 +68,23 @@ class TinyBackend(MLLMBackend):
 
     @property
     def embedding_dim(self) -> int:
+        """Read from the checkpoint's config.json, without loading its weights."""
         if self._width is None:
-            self.load_weights()
-            self._width = self.model.config.d_model
+            self._width = self._loaded(load_tiny_config).d_model
         return self._width
 
     def load_weights(self) -> None:
         if self.model is None:
-            folder = resolve_checkpoint(self.reference)
-            try:
-                self.model, self.vocabulary = load_tiny_vlm(folder)
-            except (OSError, ValueError) as error:  # a folder that holds no (or a broken) checkpoint
-                raise MLLMConfigurationError(f"cannot load the tiny MLLM from {self.reference}: {error}") from None
+            self.model, self.vocabulary = self._loaded(load_tiny_vlm)
             self.model.eval()
+
+    def _loaded[T](self, load: Callable[[Path], T]) -> T:
+        """`load(checkpoint folder)`, a folder that holds no (or a broken) checkpoint said in one line."""
+        folder = resolve_checkpoint(self.reference)
+        try:
+            return load(folder)
+        except (OSError, ValueError) as error:
+            raise MLLMConfigurationError(f"cannot load the tiny MLLM from {self.reference}: {error}") from None
 
     def offload(self) -> None:
         self.model = None

@@ -30,8 +30,9 @@ def save_tiny_vlm(model: TinyVLM, vocab: TinyVocabulary, out_dir: str | Path) ->
     vocab.save(out_dir / VOCAB_FILE)
 
 
-def load_tiny_vlm(path: str | Path) -> tuple[TinyVLM, TinyVocabulary]:
-    """The model (in eval mode) and vocabulary saved in `path`, with errors that say which file is wrong."""
+def load_tiny_config(path: str | Path) -> TinyVLMConfig:
+    """The architecture saved in `path`, read without the weights (what the policy's config needs to size
+    feature reuse), with errors that say which file is wrong."""
     path = Path(path)
     for name in (CONFIG_FILE, WEIGHTS_FILE, VOCAB_FILE):
         if not (path / name).is_file():
@@ -41,9 +42,15 @@ def load_tiny_vlm(path: str | Path) -> tuple[TinyVLM, TinyVocabulary]:
         known = {f.name for f in fields(TinyVLMConfig)}
         if not isinstance(record, dict) or set(record) - known:
             raise TypeError(f"unknown keys {sorted(set(record) - known) if isinstance(record, dict) else record}")
-        config = TinyVLMConfig(**record)
+        return TinyVLMConfig(**record)
     except (json.JSONDecodeError, TypeError) as error:
         raise ValueError(f"{path / CONFIG_FILE} is not a tiny-VLM config ({error})") from None
+
+
+def load_tiny_vlm(path: str | Path) -> tuple[TinyVLM, TinyVocabulary]:
+    """The model (in eval mode) and vocabulary saved in `path`, with errors that say which file is wrong."""
+    path = Path(path)
+    config = load_tiny_config(path)
     vocab = TinyVocabulary.load(path / VOCAB_FILE)
     if len(vocab) != config.vocab_size or vocab.bins != config.bins:
         raise ValueError(
