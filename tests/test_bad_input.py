@@ -44,6 +44,21 @@ CASES = {
     "eval: zero episode length": ("eval", [*EVAL, "--env.episode_length=0"], "`env.episode_length`: is 0"),
     # lerobot-train's env is optional, so draccus puts the reason on a line of its own, the last one
     "train: unknown task": ("train", [*TRAIN, "--env.task=kettle"], "`task`: unknown Kitchen task(s) ['kettle']"),
+    "train: a backend for the plain baseline": (
+        "train",
+        [*TRAIN, "--policy.augment_instruction=false", "--policy.mllm.backend=tiny"],
+        "`mllm.backend`: is 'tiny', but augment_instruction=false never asks it",
+    ),
+    "train: feature reuse on a backend without an embedding": (
+        "train",
+        [*TRAIN, "--policy.mllm.backend=sim", "--policy.use_feature_reuse=true"],
+        "`use_feature_reuse`: is true, but backend 'sim' answers without an embedding",
+    ),
+    "train: augmentation through the none backend": (
+        "train",
+        [*TRAIN, "--policy.mllm.backend=none"],
+        "`mllm.backend`: is 'none', which passes the plain instruction through",
+    ),
     "annotate: no dataset there": (
         "oci",
         ["annotate", f"--dataset.root={MISSING}", "--mllm.backend=sim"],
