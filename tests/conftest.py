@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import random
+from importlib.resources import files
 from pathlib import Path
 
 import pytest
@@ -73,6 +75,12 @@ def features(image_size: int = 32) -> tuple[dict[str, PolicyFeature], dict[str, 
     inputs = {key: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)) for key in CAMERAS}
     inputs[OBS_STATE] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
     return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
+
+
+TINY_MLLM_WIDTH = json.loads((Path(str(files("lerobot_oci.mllm.tiny"))) / "checkpoint" / "config.json").read_text())[
+    "d_model"
+]
+"""The shipped tiny MLLM's embedding width, from its checkpoint's own config file."""
 
 
 def tiny_config_kwargs(text_encoder: Path, image_size: int = 32) -> dict:

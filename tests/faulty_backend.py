@@ -9,11 +9,12 @@ import os
 import sys
 
 import numpy as np
+from conftest import TINY_MLLM_WIDTH
 
 from lerobot_oci.instruction import AugmentedInstruction, InstructionFormatError
 from lerobot_oci.mllm.base import MLLMBackend
 
-WIDTH = 192
+WIDTH = TINY_MLLM_WIDTH
 """The embedded tiny MLLM's width, so a checkpoint trained with it reads this backend's good answers."""
 ROBOT = (0.1, 0.5, 0.6, 1.0)
 

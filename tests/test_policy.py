@@ -5,14 +5,12 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass
-from importlib.resources import files
-from pathlib import Path
 from types import SimpleNamespace
 
 import draccus
 import pytest
 import torch
-from conftest import CAMERAS, features, raw_batch, tiny_config_kwargs
+from conftest import CAMERAS, TINY_MLLM_WIDTH, features, raw_batch, tiny_config_kwargs
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import OptimizerConfig
 from lerobot.policies.act.configuration_act import ACTConfig
@@ -32,9 +30,6 @@ STATS = {
 
 TINY_MLLM = {"augment_instruction": True, "mllm": MLLMConfig(backend="tiny")}
 """The method's settings on the embedded tiny MLLM (feature reuse follows: the backend has an embedding)."""
-TINY_CONFIG = Path(str(files("lerobot_oci.mllm.tiny"))) / "checkpoint" / "config.json"
-TINY_WIDTH = json.loads(TINY_CONFIG.read_text())["d_model"]
-"""The shipped checkpoint's width, from its own config file."""
 
 
 def _policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object, object]:
@@ -48,7 +43,7 @@ def _feature_reuse_policy(tiny_t5) -> tuple[OCIPolicy, object]:
     """OCI with feature reuse, and the plain pipeline's preprocessor: the same tokens and images, and no MLLM
     call, so each test hands the policy the embedding it wants."""
     policy, _, _ = _policy(tiny_t5, **TINY_MLLM)
-    _, plain, _ = _policy(tiny_t5)
+    plain, _ = make_oci_pre_post_processors(OCIConfig(**tiny_config_kwargs(tiny_t5)), STATS)
     return policy, plain
 
 
@@ -103,7 +98,7 @@ def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5):
     paired = preprocessor(raw_batch(batch_size=1, tasks=[long]))
     assert paired["observation.language.attention_mask"].all(), "the long row fills the 48-token budget"
     assert alone["observation.language.attention_mask"].sum() < 16, "the short row leaves most of it padding"
-    embedding = torch.randn(1, 3, TINY_WIDTH)
+    embedding = torch.randn(1, 3, TINY_MLLM_WIDTH)
     together = {key: torch.cat([alone[key], paired[key]]) for key in alone if isinstance(alone[key], torch.Tensor)}
     by_itself = policy.predict_action_chunk({**alone, OBS_MLLM_EMBEDDING: embedding})
     beside_the_long_row = policy.predict_action_chunk({**together, OBS_MLLM_EMBEDDING: embedding.repeat(2, 1, 1)})
@@ -113,15 +108,15 @@ def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5):
 def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
     policy, preprocessor = _feature_reuse_policy(tiny_t5)
     batch = preprocessor(raw_batch())
-    first = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.zeros(2, TINY_WIDTH)})
-    second = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 3, TINY_WIDTH)})
+    first = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.zeros(2, TINY_MLLM_WIDTH)})
+    second = policy.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 3, TINY_MLLM_WIDTH)})
     assert not torch.allclose(first, second)
-    loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, TINY_WIDTH)})
+    loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, TINY_MLLM_WIDTH)})
     loss.backward()
     assert policy.feature_reuse.ln_mlp.net[1].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match=re.escape("use_feature_reuse=true needs 'observation.mllm_embedding'")):
         policy.forward(batch)
-    with pytest.raises(ValueError, match=f"has width 8, the policy was built for mllm_embedding_dim={TINY_WIDTH}"):
+    with pytest.raises(ValueError, match=f"has width 8, the policy was built for mllm_embedding_dim={TINY_MLLM_WIDTH}"):
         policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, 8)})
 
 
@@ -217,7 +212,7 @@ def test_the_defaults_are_the_method_and_each_variant_is_one_flag(tiny_t5):
         config = OCIConfig(**kwargs, **flags)
         return config.augment_instruction, config.mllm.backend, config.use_feature_reuse, config.mllm_embedding_dim
 
-    assert settings() == (True, "tiny", True, TINY_WIDTH)  # OCI: the embedded MLLM, its embedding reused
+    assert settings() == (True, "tiny", True, TINY_MLLM_WIDTH)  # OCI: the embedded MLLM, its embedding reused
     assert settings(augment_instruction=False) == (False, "none", False, None)  # the paper's plain baseline
     assert settings(use_feature_reuse=False) == (True, "tiny", False, None)  # OCI w/o feature reuse
     assert settings(mllm=MLLMConfig(backend="sim")) == (True, "sim", False, None)  # oracle boxes, no embedding

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_train_args
+from conftest import TINY_MLLM_WIDTH, tiny_train_args
 from faulty_backend import FAULTS
 from lerobot.processor import create_transition
 
@@ -28,7 +28,6 @@ from lerobot_oci.mllm.tiny.backend import EMBEDDED_CHECKPOINT, resolve_checkpoin
 from lerobot_oci.processor_oci import InstructionAugmentationStep
 
 BIN = Path(sys.executable).parent
-WIDTH = 192  # the shipped checkpoint's d_model
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +46,9 @@ def kitchen_frame():
 def test_the_shipped_checkpoint_grounds_the_microwave_and_reloads_after_offload(kitchen_frame):
     image, truth = kitchen_frame
     backend = make_backend(MLLMConfig(backend="tiny", embedding_tokens=4))
-    assert backend.embedding_dim == WIDTH
+    assert backend.embedding_dim == TINY_MLLM_WIDTH
     first = backend.augment({"left": image}, "could you pull open the microwave")
-    assert first.instruction == "could you pull open the microwave" and first.embedding.shape == (4, WIDTH)
+    assert first.instruction == "could you pull open the microwave" and first.embedding.shape == (4, TINY_MLLM_WIDTH)
     assert [o.name for o in first.objects] == ["microwave"], "the referred object, no distractor"
     assert box_iou(np.array(first.objects[0].box), truth["microwave"]) > 0.6
     assert box_iou(np.array(first.robot_box), truth[ROBOT_NAME]) > 0.6
@@ -78,7 +77,7 @@ def test_the_step_adds_the_embedding_and_logs_each_call(caplog):
     start_rollout()
     with caplog.at_level(logging.INFO, logger="lerobot_oci.processor_oci"):
         out = step(transition)
-    assert out["observation"]["observation.mllm_embedding"].shape == (2, 8, WIDTH)
+    assert out["observation"]["observation.mllm_embedding"].shape == (2, 8, TINY_MLLM_WIDTH)
     assert step.calls == 2 and sum("OCI augment:" in r.getMessage() for r in caplog.records) == 2
 
 
@@ -105,11 +104,11 @@ def tiny_oci_checkpoint(kitchen_demos, tmp_path_factory, tiny_bert) -> Path:
     assert trained.returncode == 0, trained.stderr[-3000:]
     store = AnnotationStore.load(demos, MLLMConfig(backend="tiny"))
     assert len(store.records) == 4 and len(store.embeddings) == 4
-    assert all(e.shape == (8, WIDTH) for e in store.embeddings.values())
+    assert all(e.shape == (8, TINY_MLLM_WIDTH) for e in store.embeddings.values())
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
     saved = json.loads((checkpoint / "config.json").read_text())
     assert saved["augment_instruction"] is True and saved["mllm"]["backend"] == "tiny"
-    assert saved["use_feature_reuse"] is True and saved["mllm_embedding_dim"] == WIDTH
+    assert saved["use_feature_reuse"] is True and saved["mllm_embedding_dim"] == TINY_MLLM_WIDTH
     return checkpoint
 
 
