@@ -4,8 +4,8 @@
 variants (five cells with the two backends) and 1000 training steps, so its numbers are noisy and every output
 says so. `standard` is the smallest grid that can tell OCI from plain: the left view, both layouts, 10 and 25
 demonstrations, three seeds, 20 evaluation episodes per task, `plain` and `oci[tiny]` in every column and the
-ablations and the oracle in `moved/25`; each cell trains a fixed number of epochs (the steps rule) in bf16
-autocast. `full` is the protocol (both views, every variant, 50 evaluation episodes per task): weeks of CPU, a
+ablations and the oracle in `moved/25`; each cell trains a fixed number of epochs (the steps rule) in
+fp32. `full` is the protocol (both views, every variant, 50 evaluation episodes per task): weeks of CPU, a
 day or two on a GPU. Every budget runs cell by cell (each finished cell is saved; a rerun skips it;
 `--workers` and `--shard` split the grid).
 """
@@ -110,7 +110,8 @@ BUDGETS = {
         epochs=STANDARD_EPOCHS,
         batch_size=64,
         eval_episodes=20,
-        train_flags=("--policy.use_amp=true",),
+        # No --policy.use_amp: bf16 autocast pays only on CPUs with native bf16 (AMX); on one without it a step
+        # was 2.5x slower (1379 vs 547 ms), and fp32 computes the same numbers on every machine a cell may run on.
     ),
     "full": Budget(
         name="full",
