@@ -12,7 +12,7 @@ import pytest
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
 from lerobot_oci.benchmark.command import check_budget
-from lerobot_oci.benchmark.provenance import command_line
+from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan
 from lerobot_oci.benchmark.sensitivity import box_offset, shift_boxes
@@ -117,6 +117,18 @@ def test_a_record_names_its_command_as_a_person_would_type_it_again():
     script = ["examples/kitchen_expert.py", "--seeds", "50"]
     assert command_line(script) == "python examples/kitchen_expert.py --seeds 50"
     assert command_line(["-c", "--out", "a b"]) == "python -c --out 'a b'"
+
+
+def test_a_record_names_the_cpu_and_whether_it_computes_bf16_natively():
+    # Two cores of /proc/cpuinfo, each with its own lines.
+    core = "model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz\nflags\t\t: fpu avx2 avx512f sse2\n"
+    cpuinfo = f"processor\t: 0\n{core}\nprocessor\t: 1\n{core}"
+    assert cpu_description(cpuinfo) == {
+        "processor": "Intel(R) Xeon(R) Processor @ 2.00GHz",
+        "cpu_flags": ["avx2", "avx512f"],
+    }
+    amx = cpu_description("model name : Sapphire Rapids\nflags : avx512f avx512_bf16 amx_tile amx_bf16\n")
+    assert amx["cpu_flags"] == ["avx512f", "avx512_bf16", "amx_bf16", "amx_tile"]
 
 
 def test_the_steps_rule_trains_every_cell_the_same_number_of_epochs():

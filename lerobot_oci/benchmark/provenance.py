@@ -26,9 +26,33 @@ def provenance() -> dict:
     return {
         **git,
         "versions": {name: _version(name) for name in packages} | {"python": platform.python_version()},
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), **cpu_description(_cpuinfo())},
         "command": command_line(sys.argv),
     }
+
+
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+"""The instruction sets that decide what a step costs: without avx512_bf16 or AMX, bf16 autocast is emulated and
+runs slower than fp32, so two hosts' timings compare only with these beside them."""
+
+
+def cpu_description(cpuinfo: str) -> dict:
+    """The CPU's model and its SPEED_FLAGS from /proc/cpuinfo's text (`platform.processor()` is empty on Linux);
+    the platform's own answer where there is no such file."""
+    fields = dict(line.split(":", 1) for line in cpuinfo.splitlines() if ":" in line)
+    fields = {key.strip(): value.strip() for key, value in fields.items()}
+    flags = set(fields.get("flags", "").split())
+    return {
+        "processor": fields.get("model name") or platform.processor(),
+        "cpu_flags": [flag for flag in SPEED_FLAGS if flag in flags],
+    }
+
+
+def _cpuinfo() -> str:
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
 
 
 def command_line(argv: list[str]) -> str:
