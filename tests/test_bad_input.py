@@ -8,10 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import huggingface_hub
 import pytest
 from lerobot.scripts import lerobot_eval, lerobot_train
 
 from lerobot_oci.cli import main as oci_main
+from lerobot_oci.startup_errors import excepthook, restate
 
 BIN = Path(sys.executable).parent
 MISSING = "/no/such/dataset"
@@ -107,6 +109,61 @@ def test_a_bad_flag_is_one_line_naming_it_and_nothing_is_made(case, monkeypatch,
     assert status != 0
     assert err and words in err[-1], err[-5:]
     assert not any(tmp_path.iterdir()) and not Path(MISSING).exists(), "a bad flag made a folder"
+
+
+# LeRobot's own start-up code fails on these before any OCI code runs; the plugin's hook adds the last line.
+# (command, argv with {folder} for an existing folder without a checkpoint, words the last line must hold)
+STARTUP_CASES = {
+    "eval: no such checkpoint folder": (
+        "eval",
+        EVAL,
+        "`--policy.path=/no/such/checkpoint`: no such folder on this machine, and not a Hub repo id; give",
+    ),
+    "eval: a folder without config.json": (
+        "eval",
+        ["--policy.path={folder}", "--env.type=kitchen"],
+        "`--policy.path={folder}`: the folder has no config.json; give a checkpoint's folder",
+    ),
+    "eval: a repo id the offline cache does not hold": (
+        "eval",
+        ["--policy.path=oci-tests/never-downloaded", "--env.type=kitchen"],
+        "`--policy.path=oci-tests/never-downloaded`: not a folder here, and not in this machine's Hugging Face cache",
+    ),
+    "train: no such dataset folder": (
+        "train",
+        [*TRAIN, "--policy.push_to_hub=false"],
+        f"`--dataset.root={MISSING}`: no LeRobot dataset there (no meta/info.json)",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(STARTUP_CASES))
+def test_a_missing_checkpoint_or_dataset_ends_with_one_line_naming_the_flag(case, monkeypatch, capsys, tmp_path):
+    command, argv, words = STARTUP_CASES[case]
+    argv, words = [arg.replace("{folder}", str(tmp_path)) for arg in argv], words.replace("{folder}", str(tmp_path))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)  # no network lookups from a test
+    monkeypatch.setattr(sys, "argv", ["lerobot", *argv])
+    with pytest.raises(Exception) as raised:
+        (lerobot_eval.eval_main if command == "eval" else lerobot_train.train)()
+    excepthook(raised.type, raised.value, raised.tb)  # what Python calls for the uncaught error
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("lerobot-oci: ") and words in err[-1], err[-3:]
+    assert "Traceback (most recent call last):" in err, "the original traceback is kept above the line"
+    assert not any(tmp_path.iterdir()) and not Path(MISSING).exists(), "a bad flag made a folder"
+
+
+def test_a_checkpoint_the_online_hub_does_not_have_is_named_with_its_flag():
+    # Online, LeRobot turns the Hub's 404 into this FileNotFoundError (lerobot/configs/policies.py).
+    error = FileNotFoundError("config.json not found on the HuggingFace Hub in org/typo")
+    line = restate(error, ["lerobot-eval", "--policy.path=org/typo", "--env.type=kitchen"])
+    assert line.startswith("`--policy.path=org/typo`: not a folder here, and the Hub has no such checkpoint")
+    assert restate(ValueError("anything else"), ["lerobot-eval"]) is None
+
+
+def test_the_real_lerobot_eval_binary_ends_a_missing_checkpoint_with_the_plugins_line():
+    result = subprocess.run([str(BIN / "lerobot-eval"), *EVAL], capture_output=True, text=True)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("lerobot-oci: `--policy.path=/no/such/checkpoint`: ")
 
 
 def test_the_real_lerobot_eval_binary_says_a_bad_env_flag_in_one_line():
