@@ -69,21 +69,27 @@ def _chain(error: BaseException) -> Iterator[BaseException]:
         error = error.__cause__ or error.__context__
 
 
+def _flags(argv: list[str]) -> Iterator[tuple[str, str]]:
+    """(name, value) for each `--name=value` argument, in order."""
+    for arg in argv:
+        name, equals, value = arg.partition("=")
+        if equals and name.startswith("--"):
+            yield name, value
+
+
 def _flag(argv: list[str], value: str) -> str:
     """ "`--name=value`" for the flag the user gave `value` with (a path compared as a path), else "'value'"."""
-    for arg in argv:
-        name, equals, given = arg.partition("=")
-        if equals and name.startswith("--") and _same(given, value):
+    for name, given in _flags(argv):
+        if _same(given, value):
             return f"`{name}={given}`"
     return f"'{value}'"
 
 
 def _given(argv: list[str], name: str) -> str | None:
     """ "`--name=value`" when the user gave `name` a value that is not a folder here, else None."""
-    for arg in argv:
-        flag, equals, value = arg.partition("=")
-        if equals and flag == name and not Path(value).expanduser().is_dir():
-            return f"`{arg}`"
+    for flag, value in _flags(argv):
+        if flag == name and not Path(value).expanduser().is_dir():
+            return f"`{flag}={value}`"
     return None
 
 
