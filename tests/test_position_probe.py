@@ -47,5 +47,6 @@ def test_the_probe_credits_the_offset_only_when_the_actions_depend_on_it(tmp_pat
     # Offsets uniform in +-5 cm give 20 x offset a variance of 0.33 against tanh(N(0,1))'s 0.39: the offset
     # carries almost half of the first kind's action, none of the second's.
     assert moved["r2_state_and_offset"] - moved["r2_state"] > 0.3
+    assert moved["approach_r2_state_and_offset"] - moved["approach_r2_state"] > 0.3
     assert abs(blind["r2_state_and_offset"] - blind["r2_state"]) < 0.05
     assert moved["episodes"] == blind["episodes"] == 20
