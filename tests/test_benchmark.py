@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
@@ -187,6 +187,8 @@ def test_eval_info_without_tasks_and_logs_are_read_strictly():
 
 def test_a_folder_holds_one_budget_whose_grid_may_grow(tmp_path):
     check_budget(tmp_path, _budget())
+    written_by = json.loads((tmp_path / "budget.json").read_text())["written_by"]
+    assert {"commit", "dirty", "versions", "command"} <= set(written_by), "the file says which code wrote it"
     check_budget(tmp_path, _budget())
     with pytest.raises(ValueError, match=r"other settings \(steps\); use another --out"):
         check_budget(tmp_path, _budget(steps=3))
@@ -194,6 +196,12 @@ def test_a_folder_holds_one_budget_whose_grid_may_grow(tmp_path):
     assert json.loads((tmp_path / "budget.json").read_text())["seeds"] == [0, 1], "the folder records the new grid"
     with pytest.raises(ValueError, match=r"other settings \(eval_episodes\)"):
         check_budget(tmp_path, _budget(eval_episodes=5))
+    # A folder written before budgets named their writer keeps its cells and gains the name.
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "budget.json").write_text(json.dumps(asdict(_budget())))
+    check_budget(older, _budget())
+    assert "written_by" in json.loads((older / "budget.json").read_text())
 
 
 def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():

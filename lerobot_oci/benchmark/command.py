@@ -18,10 +18,12 @@ from pathlib import Path
 from lerobot_oci.benchmark.budgets import BUDGETS, Budget
 from lerobot_oci.benchmark.cells import Cell, write_result
 from lerobot_oci.benchmark.performance import PERFORMANCE_FILE, performance_report
+from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.report import write_report
 from lerobot_oci.benchmark.runner import BACKENDS_FILE, BIN, Layout, plan, run_benchmark
 
 BUDGET_FILE = "budget.json"
+WRITTEN_BY = "written_by"
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -60,18 +62,20 @@ changes how each cell is trained or evaluated."""
 
 def check_budget(folder: Path, budget: Budget) -> None:
     """A folder of cells holds one budget: cells trained or evaluated another way must not be mixed into its
-    tables. The grid may grow (another variant, more seeds); the folder then records the new grid."""
+    tables. The grid may grow (another variant, more seeds); the folder then records the new grid, with the
+    commit and command that wrote it (`written_by`)."""
     path = folder / BUDGET_FILE
     wanted = json.loads(json.dumps(asdict(budget)))
-    found = json.loads(path.read_text()) if path.exists() else wanted
-    changed = sorted(k for k in wanted if found.get(k) != wanted[k] and k not in GRID)
+    found = json.loads(path.read_text()) if path.exists() else {}
+    held = {key: value for key, value in found.items() if key != WRITTEN_BY} if found else wanted
+    changed = sorted(k for k in wanted if held.get(k) != wanted[k] and k not in GRID)
     if changed:
         raise ValueError(
             f"{folder} holds a benchmark run with other settings ({', '.join(changed)}); use another --out"
         )
-    if found != wanted or not path.exists():
+    if held != wanted or WRITTEN_BY not in found:
         folder.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(wanted, indent=1))
+        path.write_text(json.dumps({**wanted, WRITTEN_BY: provenance()}, indent=1))
 
 
 def finished(budget: Budget, out: Path, cells: Path | None = None) -> list[dict]:
