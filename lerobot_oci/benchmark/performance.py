@@ -14,54 +14,32 @@ from pathlib import Path
 
 import numpy as np
 import psutil
-import torch
 
 from lerobot_oci.benchmark.budgets import LAYOUT_NOISE, Budget
 from lerobot_oci.benchmark.cells import Cell, eval_command
+from lerobot_oci.benchmark.rollout import EvalPipeline
 
 PERFORMANCE_FILE = "performance.json"
 
 
-def _pipeline(checkpoint: Path, env_config):
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.envs.factory import make_env_pre_post_processors
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
-
-    config = PreTrainedConfig.from_pretrained(checkpoint)
-    config.pretrained_path = checkpoint
-    policy = make_policy(config, env_cfg=env_config)
-    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
-    env_pre, env_post = make_env_pre_post_processors(env_config, config)
-    return policy, preprocessor, postprocessor, env_pre, env_post
-
-
 def step_latency(checkpoint: Path, task: str, view: str, layout: str, image_size: int, steps: int) -> dict:
-    """One episode through the same chain as `lerobot-eval`'s rollout (env → processors → select_action →
-    processors → env), timing everything but the env: the first frame (MLLM, text encoder, policy) apart from
-    the per-step figures (median and p95 over the rest)."""
-    from lerobot.envs.utils import preprocess_observation
-    from lerobot.utils.constants import ACTION
-
+    """One episode through the same chain as `lerobot-eval`'s rollout, timing everything but the env: the first
+    frame (MLLM, text encoder, policy) apart from the per-step figures (median and p95 over the rest)."""
     from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 
     env_config = KitchenEnvConfig(
         task=task, camera_views=view, image_size=image_size, layout_noise=LAYOUT_NOISE[layout], episode_length=steps
     )
-    policy, preprocessor, postprocessor, env_pre, env_post = _pipeline(checkpoint, env_config)
+    pipeline = EvalPipeline.load(checkpoint, env_config)
     env = env_config.create_envs(1)[env_config.type][0]
-    policy.reset()
+    pipeline.reset()
     observation, _ = env.reset(seed=[0])
     timings = []
     for _ in range(steps):
         start = time.perf_counter()
-        batch = preprocess_observation(observation)
-        batch["task"] = list(env.call("task_description"))
-        batch = preprocessor(env_pre(batch))
-        with torch.inference_mode():
-            action = postprocessor(policy.select_action(batch))
-        action = env_post({ACTION: action})[ACTION]
+        action = pipeline.act(env, observation)
         timings.append(time.perf_counter() - start)
-        observation, *_ = env.step(action.to("cpu").numpy())
+        observation, *_ = env.step(action)
     env.close()
     rest = sorted(timings[1:])
     return {

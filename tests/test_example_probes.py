@@ -1,5 +1,5 @@
-"""`examples/probe_position_information.py` finds position information in the actions when it is there, and
-only then."""
+"""The example probes measure what they say: `probe_position_information.py` finds position information in the
+actions when it is there, and only then; `probe_rollout_failures.py` sorts failures by how far the joint got."""
 
 from __future__ import annotations
 
@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
-PROBE = Path(__file__).parents[1] / "examples" / "probe_position_information.py"
+EXAMPLES = Path(__file__).parents[1] / "examples"
 
 
-def _probe():
-    spec = importlib.util.spec_from_file_location("probe_position_information", PROBE)
+def _example(name: str):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -41,7 +42,7 @@ def _dataset(root: Path, action_follows_offset: bool, episodes: int = 20, steps:
 
 
 def test_the_probe_credits_the_offset_only_when_the_actions_depend_on_it(tmp_path):
-    probe = _probe()
+    probe = _example("probe_position_information")
     moved = probe.probe_task(*probe.load_frames(_dataset(tmp_path / "aims", True)), "microwave")
     blind = probe.probe_task(*probe.load_frames(_dataset(tmp_path / "ignores", False)), "microwave")
     # Offsets uniform in +-5 cm give 20 x offset a variance of 0.33 against tanh(N(0,1))'s 0.39: the offset
@@ -50,3 +51,25 @@ def test_the_probe_credits_the_offset_only_when_the_actions_depend_on_it(tmp_pat
     assert moved["approach_r2_state_and_offset"] - moved["approach_r2_state"] > 0.3
     assert abs(blind["r2_state_and_offset"] - blind["r2_state"]) < 0.05
     assert moved["episodes"] == blind["episodes"] == 20
+
+
+def test_failures_are_sorted_into_never_moved_and_stopped_short():
+    probe = _example("probe_rollout_failures")
+    # The microwave opens towards -0.70 rad: from a start of -0.10, -0.40 is half way and -0.70 is success.
+    assert probe.progress(-0.40, start=-0.10, threshold=-0.70) == pytest.approx(0.5)
+    assert probe.progress(-0.70, start=-0.10, threshold=-0.70) == 1.0
+    assert probe.first_move([0.0, 0.04, 0.06, 0.5]) == 2, "moved once past 5 % of the way"
+    assert probe.first_move([0.0, 0.01]) is None
+    rows = [
+        {"success": True, "max_progress": 1.0, "first_move": 12, "expert_first_move": 13},
+        {"success": False, "max_progress": 0.01, "first_move": None, "expert_first_move": 14},
+        {"success": False, "max_progress": 0.9, "first_move": 15, "expert_first_move": 13},
+    ]
+    assert probe.summary(rows) == {
+        "episodes": 3,
+        "successes": 1,
+        "never_moved": 1,
+        "moved_and_stopped_short": 1,
+        "stopped_short_progress": [0.9],
+        "first_move_delay_vs_expert": [-1, 2],
+    }

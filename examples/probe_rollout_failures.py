@@ -1,0 +1,145 @@
+"""Where a checkpoint's Kitchen rollouts fail: per episode, how far the task's joint got towards strict success,
+and when it first moved, beside the scripted expert from the same seed.
+
+A failure whose joint never moved missed the approach or the grasp; one that moved and stopped short lost the
+handle or stalled on the way; both take the whole horizon. The expert shows when the grasp is due (it reads
+the simulator's state, so it is the reference, not a rival). The rollouts go through `lerobot-eval`'s own chain
+(`lerobot_oci/benchmark/rollout.py`), from the evaluation seeds the benchmark uses (from 100000).
+
+    RUN=outputs/benchmark_standard/runs/plain-none-moved-left-25demos-seed0
+    .venv/bin/python examples/probe_rollout_failures.py --checkpoint $RUN/train/checkpoints/last/pretrained_model \\
+        --tasks bottom_burner,microwave --layout-noise 0.05 --episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from lerobot_oci.benchmark.cells import EVAL_SEED
+from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.rollout import EvalPipeline
+from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
+from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+from lerobot_oci.envs.kitchen.expert import ScriptedExpert
+from lerobot_oci.envs.kitchen.tasks import TASKS
+
+MOVED = 0.05
+"""A joint counts as moved once it has gone 5 % of the way from its start to the success threshold."""
+
+
+def progress(position: float, start: float, threshold: float) -> float:
+    """How far the task's joint has gone from its start towards the threshold: 0 at the start, 1 at success."""
+    return (position - start) / (threshold - start)
+
+
+def first_move(trace: list[float]) -> int | None:
+    return next((step for step, value in enumerate(trace) if value > MOVED), None)
+
+
+def policy_episode(pipeline: EvalPipeline, env_config: KitchenEnvConfig, seed: int, threshold: float) -> dict:
+    # A fresh single-env vector env per episode: the vector env's autoreset would otherwise start the next
+    # episode inside `step` when one ends, and the trace would mix two episodes.
+    env = env_config.create_envs(1)[env_config.type][0]
+    kitchen = env.envs[0].unwrapped
+    pipeline.reset()
+    observation, _ = env.reset(seed=[seed])
+    start, trace, success = kitchen.joint_position(), [], False
+    for _ in range(kitchen.horizon):
+        observation, _, terminated, truncated, _ = env.step(pipeline.act(env, observation))
+        # The vector env resets an ended episode only at the next step, so its last state is still there.
+        trace.append(progress(kitchen.joint_position(), start, threshold))
+        if terminated[0] or truncated[0]:
+            success = bool(terminated[0])
+            break
+    env.close()
+    return {"success": success, "steps": len(trace), "trace": trace}
+
+
+def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, threshold: float) -> dict:
+    env.reset(seed=seed)
+    expert.reset()
+    start, trace = env.joint_position(), []
+    for _ in range(env.horizon):
+        _, _, terminated, truncated, _ = env.step(expert.act())
+        trace.append(progress(env.joint_position(), start, threshold))
+        if terminated or truncated:
+            return {"success": bool(terminated), "steps": len(trace), "trace": trace}
+    return {"success": False, "steps": len(trace), "trace": trace}
+
+
+def probe_task(checkpoint: Path, task: str, episodes: int, layout_noise: float, view: str) -> list[dict]:
+    threshold = TASKS[task].success_threshold
+    env_config = KitchenEnvConfig(task=task, camera_views=view, image_size=128, layout_noise=layout_noise)
+    pipeline = EvalPipeline.load(checkpoint, env_config)
+    # The expert needs no pictures: a small render keeps it cheap and does not change the physics.
+    expert_env = FrankaKitchenEnv(task=task, camera_views=view, image_size=32, layout_noise=layout_noise)
+    expert = ScriptedExpert(expert_env)
+    rows = []
+    for seed in range(EVAL_SEED, EVAL_SEED + episodes):
+        policy = policy_episode(pipeline, env_config, seed, threshold)
+        reference = expert_episode(expert_env, expert, seed, threshold)
+        rows.append(
+            {
+                "seed": seed,
+                "success": policy["success"],
+                "steps": policy["steps"],
+                "max_progress": max(policy["trace"]),
+                "first_move": first_move(policy["trace"]),
+                "expert_first_move": first_move(reference["trace"]),
+                "expert_steps": reference["steps"],
+            }
+        )
+    expert_env.close()
+    return rows
+
+
+def summary(rows: list[dict]) -> dict:
+    failed = [row for row in rows if not row["success"]]
+    unmoved = [row for row in failed if row["first_move"] is None]
+    stalled = [row for row in failed if row["first_move"] is not None]
+    return {
+        "episodes": len(rows),
+        "successes": len(rows) - len(failed),
+        "never_moved": len(unmoved),
+        "moved_and_stopped_short": len(stalled),
+        "stopped_short_progress": sorted(round(row["max_progress"], 2) for row in stalled),
+        "first_move_delay_vs_expert": sorted(
+            row["first_move"] - row["expert_first_move"] for row in rows if row["first_move"] is not None
+        ),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint's pretrained_model folder")
+    parser.add_argument("--tasks", default="bottom_burner,microwave")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--layout-noise", type=float, default=0.0)
+    parser.add_argument("--view", default="left")
+    parser.add_argument("--json", type=Path, default=None, help="also write every episode here")
+    args = parser.parse_args()
+    tasks = {
+        task: probe_task(args.checkpoint, task, args.episodes, args.layout_noise, args.view)
+        for task in args.tasks.split(",")
+    }
+    print("| task | successes | failed, joint never moved | failed, moved and stopped short (how far) |")
+    print("|---|---|---|---|")
+    for task, rows in tasks.items():
+        row = summary(rows)
+        print(
+            f"| {task} | {row['successes']}/{row['episodes']} | {row['never_moved']} "
+            f"| {row['moved_and_stopped_short']} ({', '.join(f'{p:.2f}' for p in row['stopped_short_progress'])}) |"
+        )
+    if args.json:
+        report = {task: {"summary": summary(rows), "episodes": rows} for task, rows in tasks.items()}
+        record = {**provenance(), "checkpoint": str(args.checkpoint), "tasks": report}
+        args.json.write_text(json.dumps(record, indent=1))
+
+
+if __name__ == "__main__":
+    main()
