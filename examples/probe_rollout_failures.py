@@ -1,10 +1,11 @@
 """Where a checkpoint's Kitchen rollouts fail: per episode, how far the task's joint got towards strict success,
 and when it first moved, beside the scripted expert from the same seed.
 
-A failure whose joint never moved missed the approach or the grasp; one that moved and stopped short lost the
-handle or stalled on the way; both take the whole horizon. The expert shows when the grasp is due (it reads
-the simulator's state, so it is the reference, not a rival). The rollouts go through `lerobot-eval`'s own chain
-(`lerobot_oci/benchmark/rollout.py`), from the evaluation seeds the benchmark uses (from 100000).
+A failure whose joint never moved missed the approach or the grasp; one that moved and stopped short either
+let go of the handle (the gripper ends far from it) or stalled holding it; all take the whole horizon. The
+expert shows when the grasp is due (it reads the simulator's state, so it is the reference, not a rival). The
+rollouts go through `lerobot-eval`'s own chain (`lerobot_oci/benchmark/rollout.py`), from the evaluation
+seeds the benchmark uses (from 100000).
 
     RUN=outputs/benchmark_standard/runs/plain-none-moved-left-25demos-seed0
     .venv/bin/python examples/probe_rollout_failures.py --checkpoint $RUN/train/checkpoints/last/pretrained_model \\
@@ -18,6 +19,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from lerobot_oci.benchmark.cells import EVAL_SEED
@@ -26,6 +29,7 @@ from lerobot_oci.benchmark.rollout import EvalPipeline
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.expert import ScriptedExpert
+from lerobot_oci.envs.kitchen.kinematics import END_EFFECTOR_SITE
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
 MOVED = 0.05
@@ -35,6 +39,17 @@ MOVED = 0.05
 def progress(position: float, start: float, threshold: float) -> float:
     """How far the task's joint has gone from its start towards the threshold: 0 at the start, 1 at success."""
     return (position - start) / (threshold - start)
+
+
+HOLDING = 0.03
+"""A gripper that ends within this many metres of the expert's distance to the handle's site (the expert holds
+the handle at the end; the site is a few centimetres from where the fingers close) still holds the handle."""
+
+
+def gap_to_handle(env: FrankaKitchenEnv) -> float:
+    """Metres from the gripper (the `end_effector` site) to the current task's handle site."""
+    gripper = env.data.site(END_EFFECTOR_SITE).xpos
+    return float(np.linalg.norm(gripper - env.data.site(env.current_task.handle_site).xpos))
 
 
 def first_move(trace: list[float]) -> int | None:
@@ -56,8 +71,9 @@ def policy_episode(pipeline: EvalPipeline, env_config: KitchenEnvConfig, seed: i
         if terminated[0] or truncated[0]:
             success = bool(terminated[0])
             break
+    gap = gap_to_handle(kitchen)
     env.close()
-    return {"success": success, "steps": len(trace), "trace": trace}
+    return {"success": success, "steps": len(trace), "trace": trace, "gap_to_handle": gap}
 
 
 def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, threshold: float) -> dict:
@@ -68,8 +84,8 @@ def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, thr
         _, _, terminated, truncated, _ = env.step(expert.act())
         trace.append(progress(env.joint_position(), start, threshold))
         if terminated or truncated:
-            return {"success": bool(terminated), "steps": len(trace), "trace": trace}
-    return {"success": False, "steps": len(trace), "trace": trace}
+            break
+    return {"success": bool(terminated), "steps": len(trace), "trace": trace, "gap_to_handle": gap_to_handle(env)}
 
 
 def probe_task(checkpoint: Path, task: str, episodes: int, layout_noise: float, view: str) -> list[dict]:
@@ -89,6 +105,8 @@ def probe_task(checkpoint: Path, task: str, episodes: int, layout_noise: float, 
                 "success": policy["success"],
                 "steps": policy["steps"],
                 "max_progress": max(policy["trace"]),
+                "gap_to_handle_at_end": round(policy["gap_to_handle"], 4),
+                "expert_gap_to_handle_at_end": round(reference["gap_to_handle"], 4),
                 "first_move": first_move(policy["trace"]),
                 "expert_first_move": first_move(reference["trace"]),
                 "expert_steps": reference["steps"],
@@ -107,6 +125,9 @@ def summary(rows: list[dict]) -> dict:
         "successes": len(rows) - len(failed),
         "never_moved": len(unmoved),
         "moved_and_stopped_short": len(stalled),
+        "stopped_short_holding_the_handle": sum(
+            row["gap_to_handle_at_end"] - row["expert_gap_to_handle_at_end"] < HOLDING for row in stalled
+        ),
         "stopped_short_progress": sorted(round(row["max_progress"], 2) for row in stalled),
         "first_move_delay_vs_expert": sorted(
             row["first_move"] - row["expert_first_move"] for row in rows if row["first_move"] is not None
@@ -127,13 +148,15 @@ def main() -> None:
         task: probe_task(args.checkpoint, task, args.episodes, args.layout_noise, args.view)
         for task in args.tasks.split(",")
     }
-    print("| task | successes | failed, joint never moved | failed, moved and stopped short (how far) |")
-    print("|---|---|---|---|")
+    header = "| task | successes | failed, joint never moved | failed, moved and stopped short (how far) | holding |"
+    print(header)
+    print("|---|---|---|---|---|")
     for task, rows in tasks.items():
         row = summary(rows)
         print(
             f"| {task} | {row['successes']}/{row['episodes']} | {row['never_moved']} "
-            f"| {row['moved_and_stopped_short']} ({', '.join(f'{p:.2f}' for p in row['stopped_short_progress'])}) |"
+            f"| {row['moved_and_stopped_short']} ({', '.join(f'{p:.2f}' for p in row['stopped_short_progress'])}) "
+            f"| {row['stopped_short_holding_the_handle']} |"
         )
     if args.json:
         report = {task: {"summary": summary(rows), "episodes": rows} for task, rows in tasks.items()}

@@ -60,16 +60,22 @@ def test_failures_are_sorted_into_never_moved_and_stopped_short():
     assert probe.progress(-0.70, start=-0.10, threshold=-0.70) == 1.0
     assert probe.first_move([0.0, 0.04, 0.06, 0.5]) == 2, "moved once past 5 % of the way"
     assert probe.first_move([0.0, 0.01]) is None
+    # The expert's gripper ends 5 cm from the handle's site; one failure let go (60 cm away), one holds it.
+    ends = [0.05, 0.3, 0.6, 0.06]
     rows = [
         {"success": True, "max_progress": 1.0, "first_move": 12, "expert_first_move": 13},
         {"success": False, "max_progress": 0.01, "first_move": None, "expert_first_move": 14},
         {"success": False, "max_progress": 0.9, "first_move": 15, "expert_first_move": 13},
+        {"success": False, "max_progress": 0.6, "first_move": 13, "expert_first_move": 13},
     ]
+    for row, end in zip(rows, ends, strict=True):
+        row.update(gap_to_handle_at_end=end, expert_gap_to_handle_at_end=0.05)
     assert probe.summary(rows) == {
-        "episodes": 3,
+        "episodes": 4,
         "successes": 1,
         "never_moved": 1,
-        "moved_and_stopped_short": 1,
-        "stopped_short_progress": [0.9],
-        "first_move_delay_vs_expert": [-1, 2],
+        "moved_and_stopped_short": 2,
+        "stopped_short_holding_the_handle": 1,
+        "stopped_short_progress": [0.6, 0.9],
+        "first_move_delay_vs_expert": [-1, 0, 2],
     }
