@@ -1,0 +1,31 @@
+"""Every committed result says where it came from: the commit, whether the tree was dirty, the versions and
+the command as a person would type it again (issue 15, item 9)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+RESULTS = Path(__file__).parents[1] / "examples" / "results"
+FILES = sorted(RESULTS.rglob("*.json"))
+
+
+def _origin(record: dict) -> dict:
+    """A benchmark cell keeps its origin under `code`, a folder's budget under `written_by`; the rest at the top."""
+    return record.get("code") or record.get("written_by") or record
+
+
+@pytest.mark.parametrize("path", FILES, ids=[str(p.relative_to(RESULTS)) for p in FILES])
+def test_a_committed_result_names_its_commit_versions_and_command(path):
+    origin = _origin(json.loads(path.read_text()))
+    assert len(origin.get("commit") or "") == 40, "a full commit hash"
+    assert origin.get("dirty") is False, "made from a clean tree"
+    assert origin.get("versions", {}).get("lerobot"), "the versions it ran with"
+    command = origin.get("command", "")
+    assert command.startswith(("lerobot-oci ", "python examples/")), f"a command to type again, not {command!r}"
+
+
+def test_the_results_folder_is_not_empty():
+    assert len(FILES) >= 5
