@@ -34,8 +34,8 @@ class EvalPipeline:
         return cls(policy, preprocessor, postprocessor, *make_env_pre_post_processors(env_config, config))
 
     def reset(self) -> None:
-        """A new episode, as `lerobot-eval` starts one (it resets the policy only: our processors notice the
-        episode change themselves)."""
+        """A new episode, as `lerobot-eval` starts one: it resets the policy only, and that reset also starts the
+        OCI preprocessor's next episode (the rollout clock of `episodes.py`)."""
         self.policy.reset()
 
     def act(self, env, observation: dict) -> np.ndarray:
