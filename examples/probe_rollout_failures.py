@@ -28,7 +28,7 @@ from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.rollout import EvalPipeline
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-from lerobot_oci.envs.kitchen.expert import ScriptedExpert
+from lerobot_oci.envs.kitchen.expert import ScriptedExpert, rollout
 from lerobot_oci.envs.kitchen.kinematics import END_EFFECTOR_SITE
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
@@ -77,15 +77,12 @@ def policy_episode(pipeline: EvalPipeline, env_config: KitchenEnvConfig, seed: i
 
 
 def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, threshold: float) -> dict:
-    env.reset(seed=seed)
-    expert.reset()
-    start, trace = env.joint_position(), []
-    for _ in range(env.horizon):
-        _, _, terminated, truncated, _ = env.step(expert.act())
-        trace.append(progress(env.joint_position(), start, threshold))
-        if terminated or truncated:
-            break
-    return {"success": bool(terminated), "steps": len(trace), "trace": trace, "gap_to_handle": gap_to_handle(env)}
+    # `rollout` shows each frame before its step: the joint at the start and before every step, then the end.
+    positions = []
+    success, steps = rollout(env, expert, seed, on_step=lambda *_: positions.append(env.joint_position()))
+    positions.append(env.joint_position())
+    trace = [progress(position, positions[0], threshold) for position in positions[1:]]
+    return {"success": success, "steps": steps, "trace": trace, "gap_to_handle": gap_to_handle(env)}
 
 
 def probe_task(checkpoint: Path, task: str, episodes: int, layout_noise: float, view: str) -> list[dict]:
