@@ -89,6 +89,17 @@ CASES = {
     "annotate: unknown flag": ("oci", ["annotate", "--dataset.root=x", "--mllm.colour=red"], "colour"),
     "annotate: backend none": ("oci", ["annotate", "--dataset.root=x", "--mllm.backend=none"], "nothing to annotate"),
     "finetune: no tuning data flag": ("oci", ["finetune-mllm", "--out=x"], "data"),
+    "record: unknown task": (
+        "oci",
+        ["record-kitchen", "--root=x", "--tasks=fridge"],
+        "record-kitchen: unknown Kitchen task(s) ['fridge']",
+    ),
+    "record: negative action noise": (
+        "oci",
+        ["record-kitchen", "--root=x", "--action-noise=-0.1"],
+        "record-kitchen: action_noise is a standard deviation, so it cannot be negative",
+    ),
+    "record: no episodes": ("oci", ["record-kitchen", "--root=x", "--episodes-per-task=0"], "at least 1"),
 }
 
 

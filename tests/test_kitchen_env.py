@@ -76,6 +76,37 @@ def test_same_seed_same_first_observation_and_expert_episode(env):
     assert not np.array_equal(first_a["agent_pos"], first_c["agent_pos"])
 
 
+def test_action_noise_perturbs_what_the_arm_executes_but_not_the_labels_or_the_fingers(env, monkeypatch):
+    sigma = 0.1
+    labels, executed = [], []
+    step = env.step
+
+    def record_step(action):
+        executed.append(np.array(action))
+        return step(action)
+
+    monkeypatch.setattr(env, "step", record_step)
+
+    def keep(observation, action):
+        labels.append(action.copy())
+
+    rollout(env, ScriptedExpert(env), 7, task="light_switch", on_step=keep, action_noise=sigma)
+    labels, executed = np.stack(labels), np.stack(executed)
+    inside = np.abs(executed[:, :7]) < 1.0  # entries the [-1, 1] clip left alone
+    difference = (executed[:, :7] - labels[:, :7])[inside]
+    assert abs(difference.std() - sigma) < 0.03 and abs(difference.mean()) < 0.03, "N(0, sigma) on the arm"
+    np.testing.assert_array_equal(executed[:, 7:], labels[:, 7:])  # the fingers: exactly the expert's
+
+    # And the labels are the expert's own actions on the states the noisy episode reached: replaying the
+    # executed actions from the same reset makes the expert say the same thing at every step.
+    monkeypatch.setattr(env, "step", step)
+    expert = ScriptedExpert(env)
+    env.reset(seed=7, options={"task": "light_switch"})
+    for label, action in zip(labels, executed, strict=True):
+        np.testing.assert_allclose(expert.act(), label, atol=1e-6)
+        env.step(action)
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_expert_reaches_strict_success_within_the_horizon(env, task):
     success, steps = rollout(env, ScriptedExpert(env), seed=5, task=task)

@@ -75,11 +75,13 @@ class RecordingReport:
 
 _worker_env = None
 _worker_expert = None
+_worker_action_noise = 0.0
 
 
-def _init_worker(env_kwargs: dict) -> None:
+def _init_worker(env_kwargs: dict, action_noise: float) -> None:
     """Each worker process builds its own simulator and renderer once."""
-    global _worker_env, _worker_expert
+    global _worker_env, _worker_expert, _worker_action_noise
+    _worker_action_noise = action_noise
     from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
     from lerobot_oci.envs.kitchen.expert import ScriptedExpert
 
@@ -106,7 +108,7 @@ def _record_one(job: tuple[str, int]) -> Episode | None:
         states.append(observation["agent_pos"])
         actions.append(action)
 
-    success, _ = rollout(env, _worker_expert, seed, task=task, on_step=keep)
+    success, _ = rollout(env, _worker_expert, seed, task=task, on_step=keep, action_noise=_worker_action_noise)
     if not success:
         return None
     return Episode(
@@ -138,16 +140,22 @@ def record_kitchen(
     camera_views: str = "left,right",
     image_size: int = 128,
     layout_noise: float = 0.0,
+    action_noise: float = 0.0,
     seed: int = 0,
     workers: int = 2,
     max_attempts_per_episode: int = 4,
     use_videos: bool = True,
 ) -> RecordingReport:
-    """Record `episodes_per_task` successful expert episodes of every task into a new dataset at `root`."""
+    """Record `episodes_per_task` successful expert episodes of every task into a new dataset at `root`.
+
+    `action_noise` > 0 records DART-style (see `expert.rollout`): the arm executes the expert's action plus
+    noise, the dataset keeps the expert's action, so the demonstrations include corrections."""
     task_list = [task.name for task in resolve_tasks(tasks)]
     views = resolve_camera_views(camera_views)
     if episodes_per_task < 1:
         raise ValueError("episodes_per_task must be at least 1")
+    if action_noise < 0:
+        raise ValueError(f"action_noise is a standard deviation, so it cannot be negative (got {action_noise})")
     root = Path(root)
     if root.exists():
         raise FileExistsError(f"{root} already exists; LeRobot datasets are created in a new folder")
@@ -157,6 +165,7 @@ def record_kitchen(
         "camera_views": views,
         "image_size": image_size,
         "layout_noise": layout_noise,
+        "action_noise": action_noise,
         "seed": seed,
         "command": " ".join(sys.argv),
         "python": platform.python_version(),
@@ -180,7 +189,7 @@ def record_kitchen(
     context = multiprocessing.get_context("spawn")
     progress = tqdm(total=episodes_per_task * len(task_list), desc="recording Kitchen demonstrations", unit="ep")
     try:
-        with context.Pool(workers, initializer=_init_worker, initargs=(env_kwargs,)) as pool:
+        with context.Pool(workers, initializer=_init_worker, initargs=(env_kwargs, action_noise)) as pool:
             while any(report.kept[t] + len(ready[t]) < episodes_per_task for t in task_list):
                 jobs = []
                 for task in task_list:
@@ -236,6 +245,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-views", default="left,right")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--layout-noise", type=float, default=0.0, help="move the kitchen by up to ± this (m)")
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="record DART-style: add N(0, this) to the arm's executed actions, keep the expert's (e.g. 0.1)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
@@ -244,17 +259,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    report = record_kitchen(
-        root=args.root,
-        tasks=args.tasks,
-        episodes_per_task=args.episodes_per_task,
-        repo_id=args.repo_id,
-        camera_views=args.camera_views,
-        image_size=args.image_size,
-        layout_noise=args.layout_noise,
-        seed=args.seed,
-        workers=args.workers,
-        use_videos=not args.images,
-    )
+    """0 when every episode was recorded; 1 with one line when a setting cannot work (nothing is written)."""
+    try:
+        report = record_kitchen(
+            root=args.root,
+            tasks=args.tasks,
+            episodes_per_task=args.episodes_per_task,
+            repo_id=args.repo_id,
+            camera_views=args.camera_views,
+            image_size=args.image_size,
+            layout_noise=args.layout_noise,
+            action_noise=args.action_noise,
+            seed=args.seed,
+            workers=args.workers,
+            use_videos=not args.images,
+        )
+    except (ValueError, FileExistsError) as error:
+        print(f"record-kitchen: {error}", file=sys.stderr)
+        return 1
     print(report.summary())
     return 0

@@ -21,6 +21,8 @@ from lerobot_oci.envs.kitchen.kinematics import axis_rotation, grasp_pose
 APPROACH_STEP = 0.035
 INSERT_STEP = 0.02
 GRASP_TOLERANCE = 0.008
+# Of the ARM_JOINTS action entries, the first 7 move the arm and the last two the fingers.
+ARM_ONLY = 7
 # Fully inserted yet moving less than this per step: the fingers touch the object, so close them here.
 STALL = 0.002
 CLOSE_STEPS = 3
@@ -150,16 +152,28 @@ def rollout(
     seed: int,
     task: str | None = None,
     on_step: Callable[[dict[str, Any], np.ndarray], None] | None = None,
+    action_noise: float = 0.0,
 ) -> tuple[bool, int]:
     """Run one expert episode from `reset(seed)`; `on_step(observation, action)` sees every acted-on frame.
-    Returns whether it succeeded (strictly) and how many steps it took."""
+    Returns whether it succeeded (strictly) and how many steps it took.
+
+    With `action_noise` > 0 the env executes the expert's arm action plus Gaussian noise of that standard
+    deviation (action units, seeded by `seed`) while `on_step` still gets the expert's own action: DART's
+    recipe, so the demonstrations show the expert correcting from states a slightly wrong policy reaches.
+    The fingers get no noise, since the expert never re-grasps a dropped handle.
+    """
     obs, _ = env.reset(seed=seed, options={"task": task} if task else None)
     expert.reset()
+    noise = np.random.default_rng(seed)
     for step in range(1, env.horizon + 1):
         action = expert.act()
         if on_step is not None:
             on_step(obs, action)
-        obs, _, terminated, truncated, _ = env.step(action)
+        executed = action.copy()
+        if action_noise > 0:
+            executed[:ARM_ONLY] += noise.normal(0.0, action_noise, ARM_ONLY)
+            executed = np.clip(executed, -1.0, 1.0)
+        obs, _, terminated, truncated, _ = env.step(executed)
         if terminated or truncated:
             return bool(terminated), step
     return False, env.horizon
