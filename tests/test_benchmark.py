@@ -269,6 +269,52 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     benchmark(budget, out, workers=2, measure=False, cells=records)
     assert {p.name: p.stat().st_mtime_ns for p in records.iterdir()} == before, "finished cells are skipped"
 
+    # A record evaluated on other seeds (as before `eval_seed` was kept) stays out of the tables, and the next
+    # run evaluates its checkpoint again instead of training it again.
+    plain = records / "plain-none-fixed-left-1demos-seed0.json"
+    old = json.loads(plain.read_text())
+    plain.write_text(json.dumps({key: value for key, value in old.items() if key != "eval_seed"}))
+    shown = benchmark(budget, out, report_only=True, cells=records)
+    assert old["key"] not in {cell["key"] for cell in shown["cells"]}
+    weights = Path(old["checkpoint"]) / "model.safetensors"
+    trained_at = weights.stat().st_mtime_ns
+    benchmark(budget, out, workers=2, measure=False, cells=records)
+    renewed = json.loads(plain.read_text())
+    assert renewed["eval_seed"] == old["eval_seed"] and renewed["evaluated_by"]["commit"]
+    assert weights.stat().st_mtime_ns == trained_at, "not trained again"
+    for kept in ("steps", "train_seconds", "final_loss", "code", "positions"):
+        assert renewed[kept] == old[kept], kept
+    assert renewed["commands"]["train"] == old["commands"]["train"]
+    assert f"--seed={old['eval_seed']}" in renewed["commands"]["eval"]
+    others = {p.name: p.stat().st_mtime_ns for p in records.iterdir() if p != plain}
+    assert others == {name: t for name, t in before.items() if name != plain.name}, "only the stale cell ran"
+
+
+def test_evaluation_refuses_seeds_the_dataset_was_recorded_from(tmp_path):
+    from lerobot_oci.benchmark.runner import check_held_out
+    from lerobot_oci.data.record_kitchen import RECORDING_FILE
+
+    # Seeds 5 and 6 made demonstrations, 9 was tried and rejected: all three start episodes a demo could start.
+    recording = {"episodes": [{"seed": 5}, {"seed": 6}], "rejected_seeds": {"microwave": [9]}}
+    (tmp_path / RECORDING_FILE).parent.mkdir(parents=True)
+    (tmp_path / RECORDING_FILE).write_text(json.dumps(recording))
+    check_held_out(tmp_path, 10, 20)
+    check_held_out(tmp_path, 0, 5)  # 0..4
+    for first, episodes in ((0, 6), (6, 1), (9, 1), (7, 3)):
+        with pytest.raises(ValueError, match=r"include \d+ recording seeds"):
+            check_held_out(tmp_path, first, episodes)
+
+
+def test_the_evaluation_seeds_lie_outside_every_seed_the_recorder_tries():
+    """The recorder tries task i's seeds from i * SEEDS_PER_TASK (recording seed 0), at most
+    max_attempts_per_episode (4) times the demonstrations per task; the standard budget evaluates 20 per task."""
+    from lerobot_oci.benchmark.cells import EVAL_SEED
+    from lerobot_oci.data.record_kitchen import SEEDS_PER_TASK
+
+    budget = BUDGETS["standard"]
+    tried = {i * SEEDS_PER_TASK + k for i in range(len(budget.tasks)) for k in range(4 * max(budget.demos))}
+    assert not tried & set(range(EVAL_SEED, EVAL_SEED + budget.eval_episodes))
+
 
 def test_the_command_refuses_bad_shards_and_model_pairs(tmp_path, capsys):
     from lerobot_oci.cli import build_parser, main

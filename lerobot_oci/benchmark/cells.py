@@ -12,8 +12,11 @@ from pathlib import Path
 from lerobot_oci.benchmark.budgets import LAYOUT_NOISE, Budget
 from lerobot_oci.benchmark.variants import VARIANTS
 
-EVAL_SEED = 100_000
-"""First evaluation seed: far from the recording seeds, and the same for every cell (paired comparisons)."""
+EVAL_SEED = 10_000_000
+"""First evaluation seed, the same for every cell (paired comparisons). An episode's seed fixes its start (arm,
+kitchen offset), so no evaluation seed may be a seed the recorder tried: it tries seed s of task i from
+i * 100_000 (recording seed 0), so 10^7 stays clear of up to 100 tasks. (Until 2026-12-17 it was 100_000,
+the hinged cabinet's first recording seed: its evaluation episodes restarted its training demonstrations.)"""
 
 
 @dataclass(frozen=True)
@@ -126,5 +129,12 @@ def cell_record(cell: Cell, per_task: dict[str, list[bool]], **details) -> dict:
         "success_rate": sum(episodes) / len(episodes),
         "n_episodes": len(episodes),
         "per_task": {task: {"success_rate": sum(s) / len(s), "successes": s} for task, s in per_task.items()},
+        "eval_seed": EVAL_SEED,
         **details,
     }
+
+
+def evaluated_as_now(record: dict) -> bool:
+    """Whether a finished cell was evaluated on today's seeds; a record from before `eval_seed` was kept
+    (or with another) must be evaluated again before it joins a table."""
+    return record.get("eval_seed") == EVAL_SEED

@@ -16,7 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from lerobot_oci.benchmark.budgets import BUDGETS, Budget
-from lerobot_oci.benchmark.cells import Cell, write_result
+from lerobot_oci.benchmark.cells import Cell, evaluated_as_now, write_result
 from lerobot_oci.benchmark.performance import PERFORMANCE_FILE, performance_report
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.report import write_report
@@ -79,8 +79,13 @@ def check_budget(folder: Path, budget: Budget) -> None:
 
 
 def finished(budget: Budget, out: Path, cells: Path | None = None) -> list[dict]:
+    """The records the tables may show: finished cells evaluated on today's seeds (others are logged)."""
     layout = Layout(out, cells)
-    return [json.loads(layout.result(c).read_text()) for c in plan(budget) if layout.result(c).exists()]
+    records = [json.loads(layout.result(c).read_text()) for c in plan(budget) if layout.result(c).exists()]
+    stale = [r["key"] for r in records if not evaluated_as_now(r)]
+    if stale:
+        logging.warning("left out of the report, evaluated on other seeds (a run evaluates them again): %s", stale)
+    return [r for r in records if evaluated_as_now(r)]
 
 
 def report(budget: Budget, out: Path, records: list[dict], failed: list[str], performance: dict | None) -> dict:

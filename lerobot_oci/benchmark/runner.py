@@ -18,10 +18,12 @@ from tqdm import tqdm
 
 from lerobot_oci.benchmark.budgets import LAYOUT_NOISE, Budget
 from lerobot_oci.benchmark.cells import (
+    EVAL_SEED,
     Cell,
     cell_record,
     dataset_name,
     eval_command,
+    evaluated_as_now,
     final_loss,
     successes_per_task,
     train_command,
@@ -112,6 +114,22 @@ def record_datasets(budget: Budget, layout: Layout, workers: int) -> None:
             (root / COMPLETE_MARKER).touch()
 
 
+def check_held_out(root: Path, first_seed: int, episodes: int) -> None:
+    """Refuse to evaluate on a seed the dataset at `root` was recorded from (the recorder's report lists every
+    seed it tried): with the same seed an evaluation episode starts exactly where a demonstration did."""
+    from lerobot_oci.data.record_kitchen import RECORDING_FILE
+
+    recording = json.loads((root / RECORDING_FILE).read_text())
+    tried = {episode["seed"] for episode in recording["episodes"]}
+    tried |= {seed for seeds in recording["rejected_seeds"].values() for seed in seeds}
+    shared = sorted(tried & set(range(first_seed, first_seed + episodes)))
+    if shared:
+        raise ValueError(
+            f"evaluation seeds {first_seed}..{first_seed + episodes - 1} include {len(shared)} recording seeds of "
+            f"{root} (from {shared[0]}): evaluate from other seeds or record with another --seed"
+        )
+
+
 def prepare_backends(budget: Budget, layout: Layout, models: dict[str, str]) -> dict[str, BackendInfo]:
     """Annotate every dataset once per backend the budget's variants use. A backend that cannot load (no
     weights on this machine) is reported as unavailable, and its cells are skipped with that reason."""
@@ -156,6 +174,23 @@ def _run_logged(command: list[str], log: Path, threads: int) -> str:
     return text
 
 
+def _checkpoint(layout: Layout, cell: Cell) -> Path:
+    return layout.run(cell) / "train" / "checkpoints" / "last" / "pretrained_model"
+
+
+def _evaluate(cell: Cell, budget: Budget, layout: Layout, device: str, threads: int) -> tuple[dict, float, list[str]]:
+    """`lerobot-eval` on the cell's checkpoint: each task's successes, the seconds it took and the command."""
+    run = layout.run(cell)
+    if (run / "eval").exists():
+        shutil.rmtree(run / "eval")
+    evaluate = eval_command(cell, budget, _checkpoint(layout, cell), run / "eval", device)
+    start = time.monotonic()
+    _run_logged(evaluate, run / "eval.log", threads)
+    eval_seconds = time.monotonic() - start
+    eval_info = json.loads((run / "eval" / "eval_info.json").read_text())
+    return successes_per_task(eval_info), round(eval_seconds, 1), evaluate
+
+
 def run_cell(
     cell: Cell, budget: Budget, layout: Layout, backend: BackendInfo | None, device: str, threads: int
 ) -> dict:
@@ -171,18 +206,14 @@ def run_cell(
     start = time.monotonic()
     train_log = _run_logged(train, run / "train.log", threads)
     train_seconds = time.monotonic() - start
-    checkpoint = run / "train" / "checkpoints" / "last" / "pretrained_model"
-    evaluate = eval_command(cell, budget, checkpoint, run / "eval", device)
-    start = time.monotonic()
-    _run_logged(evaluate, run / "eval.log", threads)
-    eval_seconds = time.monotonic() - start
-    eval_info = json.loads((run / "eval" / "eval_info.json").read_text())
+    per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
+    checkpoint = _checkpoint(layout, cell)
     record = cell_record(
         cell,
-        successes_per_task(eval_info),
+        per_task,
         steps=steps,
         train_seconds=round(train_seconds, 1),
-        eval_seconds=round(eval_seconds, 1),
+        eval_seconds=eval_seconds,
         positions=box_sensitivity(checkpoint),
         final_loss=final_loss(train_log),
         train_samples_per_s=train_throughput(train_log, budget.batch_size),
@@ -192,6 +223,29 @@ def run_cell(
     )
     write_result(layout.result(cell), record)
     return record
+
+
+TRAINING_FIELDS = ("steps", "train_seconds", "positions", "final_loss", "train_samples_per_s", "checkpoint", "code")
+"""What a re-evaluation keeps of a record: everything its checkpoint's training and its weights determine."""
+
+
+def reevaluate_cell(record: dict, cell: Cell, budget: Budget, layout: Layout, device: str, threads: int) -> dict:
+    """Evaluate a finished cell's checkpoint again on today's seeds (`evaluated_as_now`), keeping what its
+    training measured; `evaluated_by` names the code that evaluated it, `code` still the code that trained it."""
+    per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
+    kept = {name: record[name] for name in TRAINING_FIELDS}
+    commands = {"train": record["commands"]["train"], "eval": " ".join(evaluate)}
+    renewed = cell_record(cell, per_task, eval_seconds=eval_seconds, commands=commands, **kept)
+    renewed["evaluated_by"] = provenance()
+    write_result(layout.result(cell), renewed)
+    return renewed
+
+
+def _stale(layout: Layout, cell: Cell) -> dict | None:
+    """The cell's finished record if it was evaluated on other seeds than today's, else None."""
+    path = layout.result(cell)
+    record = json.loads(path.read_text()) if path.exists() else None
+    return record if record is not None and not evaluated_as_now(record) else None
 
 
 def run_benchmark(
@@ -208,11 +262,14 @@ def run_benchmark(
     out = Path(out)
     layout = Layout(out, cells)
     record_datasets(budget, layout, workers=max(2, workers))
+    for kitchen_layout in budget.layouts:
+        for view in budget.views:
+            check_held_out(layout.data(kitchen_layout, view), EVAL_SEED, budget.eval_episodes)
     backends = prepare_backends(budget, layout, models or {})
     write_result(out / BACKENDS_FILE, {name: asdict(info) for name, info in backends.items()})
     index, count = shard
     cells = plan(budget)[index::count]
-    todo = [c for c in cells if not layout.result(c).exists() and not _unavailable(c, backends)]
+    todo = [c for c in cells if (not layout.result(c).exists() or _stale(layout, c)) and not _unavailable(c, backends)]
     skipped = [c for c in cells if _unavailable(c, backends)]
     for cell in skipped:
         logging.warning("skipping %s: backend %s unavailable", cell.key, cell.backend)
@@ -229,10 +286,15 @@ def run_benchmark(
         ThreadPoolExecutor(max_workers=workers) as pool,
         tqdm(total=len(todo), desc="benchmark cells", unit="cell") as bar,
     ):
-        futures = {
-            pool.submit(run_cell, cell, budget, layout, backends.get(cell.backend), device, threads): cell
-            for cell in todo
-        }
+        futures = {}
+        for cell in todo:
+            stale = _stale(layout, cell)
+            if stale is not None and _checkpoint(layout, cell).exists():
+                logging.info("%s was evaluated on other seeds: evaluating its checkpoint again", cell.key)
+                job = pool.submit(reevaluate_cell, stale, cell, budget, layout, device, threads)
+            else:  # new, or stale without its checkpoint on this machine: trained again
+                job = pool.submit(run_cell, cell, budget, layout, backends.get(cell.backend), device, threads)
+            futures[job] = cell
         for future in as_completed(futures):
             cell = futures[future]
             try:
