@@ -41,7 +41,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpars
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    # force: an import (LeRobot's) may have set up the root logger already, which would drop our INFO lines
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
     parser, runners = build_parser()
     args, flags = parser.parse_known_args(argv)
     if getattr(args, "draccus_flags", False):
