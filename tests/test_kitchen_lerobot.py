@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +68,39 @@ def test_recording_refuses_bad_input_before_writing(tmp_path):
     (tmp_path / "taken").mkdir()
     with pytest.raises(FileExistsError):
         record_kitchen(tmp_path / "taken", episodes_per_task=1)
+
+
+def test_a_terminated_recording_takes_its_workers_with_it(tmp_path):
+    """`kill` (SIGTERM) on a recording must not leave its two simulator workers running."""
+    command = [str(BIN / "lerobot-oci"), "record-kitchen", "--root", str(tmp_path / "demos"), "--tasks", "light_switch"]
+    command += ["--episodes-per-task", "50", "--camera-views", "left", "--image-size", "32", "--workers", "2"]
+    recording = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children() -> list[int]:
+        found = subprocess.run(["pgrep", "-P", str(recording.pid)], capture_output=True, text=True).stdout
+        return [int(pid) for pid in found.split()]
+
+    deadline = time.monotonic() + 180
+    while not (tmp_path / "demos" / "meta").exists() or len(children()) < 3:  # 2 workers + resource tracker
+        assert recording.poll() is None and time.monotonic() < deadline, "the recording never started its pool"
+        time.sleep(0.5)
+    started = children()
+    recording.send_signal(signal.SIGTERM)
+    assert recording.wait(timeout=60) != 0
+
+    def alive(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 20
+    while any(alive(pid) for pid in started) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    survivors = [pid for pid in started if alive(pid)]
+    for pid in survivors:  # not left to load the machine after a failure
+        os.kill(pid, signal.SIGKILL)
+    assert not survivors, "workers outlived the recording"
 
 
 def _lerobot_eval(checkpoint: Path, output: Path, task: str, episode_length: int, episodes: int):

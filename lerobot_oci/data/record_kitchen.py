@@ -14,7 +14,9 @@ import argparse
 import json
 import multiprocessing
 import platform
+import signal
 import sys
+import threading
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -188,6 +190,10 @@ def record_kitchen(
     first_states: dict[int, list[float]] = {}
     context = multiprocessing.get_context("spawn")
     progress = tqdm(total=episodes_per_task * len(task_list), desc="recording Kitchen demonstrations", unit="ep")
+    # A SIGTERM (kill, a timeout) would end this process without leaving the pool's `with`, and its workers
+    # would go on recording for nobody; as an exception it leaves the `with`, which terminates them.
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous_handler = signal.signal(signal.SIGTERM, _exit_on_sigterm) if in_main_thread else None
     try:
         with context.Pool(workers, initializer=_init_worker, initargs=(env_kwargs, action_noise)) as pool:
             while any(report.kept[t] + len(ready[t]) < episodes_per_task for t in task_list):
@@ -220,9 +226,15 @@ def record_kitchen(
     finally:
         progress.close()
         dataset.finalize()
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous_handler)
     (root / RECORDING_FILE).write_text(json.dumps(asdict(report), indent=1))
     write_first_environment_states(root, first_states)
     return report
+
+
+def _exit_on_sigterm(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _episode_record(index: int, episode: Episode) -> dict:
