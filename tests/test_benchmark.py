@@ -202,6 +202,15 @@ def test_a_folder_holds_one_budget_whose_grid_may_grow(tmp_path):
     (older / "budget.json").write_text(json.dumps(asdict(_budget())))
     check_budget(older, _budget())
     assert "written_by" in json.loads((older / "budget.json").read_text())
+    # A setting added to Budget later is read in an older folder at its default: clean recordings.
+    before_noise = tmp_path / "before_noise"
+    before_noise.mkdir()
+    (before_noise / "budget.json").write_text(
+        json.dumps({k: v for k, v in asdict(_budget()).items() if k != "action_noise"})
+    )
+    check_budget(before_noise, _budget())
+    with pytest.raises(ValueError, match=r"other settings \(action_noise\)"):
+        check_budget(before_noise, _budget(action_noise=0.05))
 
 
 def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():

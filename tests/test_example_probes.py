@@ -1,5 +1,6 @@
 """The example probes measure what they say: `probe_position_information.py` finds position information in the
-actions when it is there, and only then; `probe_rollout_failures.py` sorts failures by how far the joint got."""
+actions when it is there, and only then; `probe_rollout_failures.py` sorts failures by how far the joint got;
+`probe_long_tasks.py` records the demonstrations with the remedy it is given."""
 
 from __future__ import annotations
 
@@ -79,3 +80,21 @@ def test_failures_are_sorted_into_never_moved_and_stopped_short():
         "stopped_short_progress": [0.6, 0.9],
         "first_move_delay_vs_expert": [-1, 0, 2],
     }
+
+
+def test_the_long_task_probe_records_its_tasks_with_the_action_noise_it_is_given(tmp_path, monkeypatch):
+    from lerobot_oci.benchmark.runner import Layout, plan, record_datasets
+    from lerobot_oci.data import record_kitchen
+
+    probe = _example("probe_long_tasks")
+    args = probe.parse_args(["--out", str(tmp_path), "--action-noise", "0.05", "--tasks", "microwave"])
+    recorded = []
+
+    def record(root, **settings):
+        root.mkdir(parents=True)
+        recorded.append(settings)
+
+    monkeypatch.setattr(record_kitchen, "record_kitchen", record)
+    record_datasets(probe.probe_budget(args), Layout(tmp_path), workers=2)
+    assert [(s["tasks"], s["action_noise"], s["episodes_per_task"]) for s in recorded] == [("microwave", 0.05, 25)]
+    assert [c.key for c in plan(probe.probe_budget(args))] == ["plain-none-fixed-left-25demos-seed0"]

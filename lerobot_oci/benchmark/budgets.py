@@ -47,6 +47,9 @@ class Budget:
     run in every `layout/demos` column."""
     noisy: bool = False
     """Whether the budget is too small for its numbers to be read as the method's."""
+    action_noise: float = 0.0
+    """DART-style recording (`record-kitchen --action-noise`): the arm executes the expert's action plus
+    N(0, action_noise) while the datasets keep the expert's own, so they show corrections; 0 records clean."""
 
     def __post_init__(self) -> None:
         unknown = [layout for layout in self.layouts if layout not in LAYOUT_NOISE]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 from lerobot_oci.benchmark.budgets import BUDGETS, Budget
@@ -67,7 +67,9 @@ def check_budget(folder: Path, budget: Budget) -> None:
     path = folder / BUDGET_FILE
     wanted = json.loads(json.dumps(asdict(budget)))
     found = json.loads(path.read_text()) if path.exists() else {}
-    held = {key: value for key, value in found.items() if key != WRITTEN_BY} if found else wanted
+    # A setting added to Budget after the folder was written is read there at its default: the cells were run so.
+    defaults = json.loads(json.dumps({f.name: f.default for f in fields(Budget) if f.default is not MISSING}))
+    held = {**defaults, **{key: value for key, value in found.items() if key != WRITTEN_BY}} if found else wanted
     changed = sorted(k for k in wanted if held.get(k) != wanted[k] and k not in GRID)
     if changed:
         raise ValueError(

@@ -108,6 +108,7 @@ def record_datasets(budget: Budget, layout: Layout, workers: int) -> None:
                 camera_views=view,
                 image_size=budget.image_size,
                 layout_noise=LAYOUT_NOISE[kitchen_layout],
+                action_noise=budget.action_noise,
                 workers=workers,
                 use_videos=False,
             )
