@@ -11,8 +11,8 @@ benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule
         --train-flag=--policy.chunk_size=10 --train-flag=--policy.n_action_steps=1 \\
         --train-flag=--policy.temporal_ensemble_coeff=0.01
 
-Each folder is one probe (a rerun resumes it, other settings are refused); the per-task success rates are
-printed and kept in OUT/results.json with the commands that produced them.
+Each folder is one probe (a rerun resumes it, other settings are refused, another `--seed` adds a cell); the
+per-task success rates are printed and kept in OUT/results.json with the commands that produced them.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--backend", default="tiny", help="the MLLM backend of an OCI variant")
     parser.add_argument("--layout", default="fixed", choices=sorted(LAYOUT_NOISE))
     parser.add_argument("--demos", type=int, default=25)
+    parser.add_argument("--seed", type=int, default=0, help="the training seed")
     parser.add_argument("--action-noise", type=float, default=0.0, help="DART-style recording (0: clean)")
     parser.add_argument("--train-flag", action="append", default=[], help="an extra lerobot-train flag")
     parser.add_argument("--epochs", type=float, default=BUDGETS["standard"].epochs)
@@ -54,7 +55,7 @@ def probe_budget(args: argparse.Namespace) -> Budget:
         tasks=tuple(args.tasks.split(",")),
         layouts=(args.layout,),
         demos=(args.demos,),
-        seeds=(0,),
+        seeds=(args.seed,),
         variants=(args.variant,),
         backends=(args.backend,),
         only=(),
