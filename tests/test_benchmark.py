@@ -80,8 +80,11 @@ def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_mov
     ablations = ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]", "oci_box_tokens[tiny]")
     assert by_row == dict.fromkeys(ablations, moved_25)
     assert len(budget.tasks) * budget.eval_episodes * len(budget.seeds) >= 300, "episodes per row and column"
-    assert {c.seed for c in cells[: len(cells) // 3]} == {0}, "a run cut short has whole seeds"
+    comparison = [c for c in cells if c.row in ("plain", "oci[tiny]")]
+    assert cells[: len(comparison)] == comparison, "plain and OCI in every column come before the ablations"
+    assert [c.seed for c in comparison] == sorted(c.seed for c in comparison), "a run cut short has whole seeds"
     assert [c.row for c in cells[:2]] == ["plain", "oci[tiny]"] and cells[0].column == "moved/25", "the first pair"
+    assert [c.seed for c in cells[len(comparison) :]] == sorted(c.seed for c in cells[len(comparison) :])
 
 
 @pytest.mark.parametrize(
@@ -104,7 +107,7 @@ def test_a_variants_train_command_gives_the_policy_its_name_says(variant, backen
     from lerobot_oci.benchmark.cells import train_command
 
     cell = Cell(variant, backend, "moved", "left", 25, 0)
-    command = train_command(cell, BUDGETS["standard"], Path("/data"), Path("/out"), "cpu", 10)
+    command = train_command(cell, BUDGETS["standard"], Path("/data"), Path("/out"), "cpu", 10, 500)
     policy = draccus.parse(TrainPipelineConfig, args=command[1:]).policy
     settings = (policy.augment_instruction, policy.mllm.backend, policy.use_feature_reuse)
     assert (*settings, policy.use_absolute_position, policy.use_relative_position) == expected
@@ -297,6 +300,48 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert f"--seed={old['eval_seed']}" in renewed["commands"]["eval"]
     others = {p.name: p.stat().st_mtime_ns for p in records.iterdir() if p != plain}
     assert others == {name: t for name, t in before.items() if name != plain.name}, "only the stale cell ran"
+
+
+def test_an_interrupted_cell_resumes_from_its_last_checkpoint(tmp_path):
+    """A cell killed after its first checkpoint trains on from it with LeRobot's `--resume=true` on the next
+    run (its record says so); one killed after training, during evaluation, is evaluated without training."""
+    import subprocess
+    import threading
+    import time
+
+    from lerobot_oci.benchmark.resume import CellTraining
+    from lerobot_oci.benchmark.runner import CellFailed, Layout, record_datasets, run_cell
+
+    budget = _budget(variants=("plain",), steps=40)
+    layout = Layout(tmp_path / "bench")
+    record_datasets(budget, layout, workers=1)
+    (cell,) = plan(budget)
+    checkpoints = layout.run(cell) / "train" / "checkpoints"
+
+    def kill_after_the_first_checkpoint() -> None:
+        while not (checkpoints / "last").exists():
+            time.sleep(0.02)
+        subprocess.run(["pkill", "-9", "-f", f"output_dir={layout.run(cell)}/train"], check=False)
+
+    killer = threading.Thread(target=kill_after_the_first_checkpoint)
+    killer.start()
+    with pytest.raises(CellFailed):
+        run_cell(cell, budget, layout, None, "cpu", threads=1, checkpoint_every=10)
+    killer.join()
+    assert (checkpoints / "last").resolve().name == "000010", "killed before its second checkpoint"
+
+    record = run_cell(cell, budget, layout, None, "cpu", threads=1, checkpoint_every=10)
+    assert record["resumed_from"] == [10] and record["steps"] == 40 and record["train_seconds"] > 0
+    assert "Resuming data order" in (layout.run(cell) / "train-from-10.log").read_text(), "LeRobot's resume ran"
+    assert [p.name for p in checkpoints.iterdir() if p.name != "last"] == ["000040"], "earlier checkpoints go"
+
+    weights = checkpoints / "last" / "pretrained_model" / "model.safetensors"
+    trained_at = weights.stat().st_mtime_ns
+    again = run_cell(cell, budget, layout, None, "cpu", threads=1, checkpoint_every=10)
+    assert weights.stat().st_mtime_ns == trained_at, "a finished training is not run again"
+    assert again["resumed_from"] == [10] and again["train_seconds"] == record["train_seconds"]
+    other = CellTraining(layout.run(cell), [*json.loads((layout.run(cell) / "train_command.json").read_text()), "-x"])
+    assert other.resume_point() is None, "another command never resumes this one's checkpoint"
 
 
 def test_evaluation_refuses_seeds_the_dataset_was_recorded_from(tmp_path):

@@ -35,7 +35,7 @@ def _benchmark_cell(variant: str, backend: str | None) -> TrainPipelineConfig:
     budget = BUDGETS["standard"]
     cell = Cell(variant, backend, "fixed", "left", 25, 0)
     steps = budget.training_steps(5239)  # the 25-demo dataset's frames
-    command = train_command(cell, budget, Path("/data/kitchen"), Path("/out"), "cpu", steps)
+    command = train_command(cell, budget, Path("/data/kitchen"), Path("/out"), "cpu", steps, 500)
     return draccus.parse(TrainPipelineConfig, args=command[1:])
 
 

@@ -52,8 +52,11 @@ def training_episodes(cell: Cell, budget: Budget) -> list[int]:
     return list(range(cell.demos * len(budget.tasks)))
 
 
-def train_command(cell: Cell, budget: Budget, data_root: Path, output: Path, device: str, steps: int) -> list[str]:
-    """`lerobot-train` on the cell's demonstrations for `steps` steps (the budget's steps rule)."""
+def train_command(
+    cell: Cell, budget: Budget, data_root: Path, output: Path, device: str, steps: int, checkpoint_every: int
+) -> list[str]:
+    """`lerobot-train` on the cell's demonstrations for `steps` steps (the budget's steps rule), saving a
+    checkpoint to resume from every `checkpoint_every` steps and at the end."""
     episodes = ",".join(map(str, training_episodes(cell, budget)))
     return [
         "lerobot-train",
@@ -67,7 +70,7 @@ def train_command(cell: Cell, budget: Budget, data_root: Path, output: Path, dev
         *budget.train_flags,
         f"--steps={steps}",
         f"--batch_size={budget.batch_size}",
-        f"--save_freq={steps}",
+        f"--save_freq={min(checkpoint_every, steps)}",
         f"--log_freq={max(1, steps // 20)}",
         f"--num_workers={budget.num_workers}",
         f"--seed={cell.seed}",

@@ -20,7 +20,7 @@ from lerobot_oci.benchmark.cells import Cell, evaluated_as_now, write_result
 from lerobot_oci.benchmark.performance import PERFORMANCE_FILE, performance_report
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.report import write_report
-from lerobot_oci.benchmark.runner import BACKENDS_FILE, BIN, Layout, plan, run_benchmark
+from lerobot_oci.benchmark.runner import BACKENDS_FILE, BIN, DEFAULT_CHECKPOINT_EVERY, Layout, plan, run_benchmark
 
 BUDGET_FILE = "budget.json"
 WRITTEN_BY = "written_by"
@@ -52,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the finished cells")
     parser.add_argument(
         "--cells", type=Path, default=None, help="folder for the finished cells' records (default OUT/cells)"
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=DEFAULT_CHECKPOINT_EVERY,
+        help="training steps between the checkpoints an interrupted cell resumes from",
     )
 
 
@@ -132,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         models=dict(args.mllm_model),
         cells=args.cells,
+        checkpoint_every=args.checkpoint_every,
     )
     print((args.out / "results.md").read_text())
     return 0

@@ -32,12 +32,15 @@ from lerobot_oci.benchmark.cells import (
 )
 from lerobot_oci.benchmark.performance import train_throughput
 from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.resume import CellTraining
 from lerobot_oci.benchmark.sensitivity import box_sensitivity
 from lerobot_oci.benchmark.variants import backends_for, resolve_variants
 
 COMPLETE_MARKER = ".benchmark_complete"
 BACKENDS_FILE = "backends.json"
 BIN = Path(sys.executable).parent
+DEFAULT_CHECKPOINT_EVERY = 500
+"""Training steps between checkpoints a cell resumes from (about 4 minutes of an OCI cell on two cores)."""
 
 
 class CellFailed(RuntimeError):
@@ -71,9 +74,11 @@ class BackendInfo:
 
 
 def plan(budget: Budget) -> list[Cell]:
-    """Every cell of the budget in a stable order: seed by seed, so a run cut short has whole seeds, and
-    within a seed the columns with more demonstrations first, the moved layout (where positions should pay)
-    before the fixed one, so its first cells already pair OCI with plain where it matters most."""
+    """Every cell of the budget in a stable order: first the rows that run in every column (plain and OCI: the
+    comparison the tables are for), then the rows `only` restricts (the ablations); each part seed by seed, so
+    a run cut short has whole seeds, and within a seed the columns with more demonstrations first, the moved
+    layout (where positions should pay) before the fixed one."""
+    restricted = {row for row, _ in budget.only}
     cells = []
     for variant in resolve_variants(list(budget.variants)):
         for backend in backends_for(variant, list(budget.backends)):
@@ -84,7 +89,7 @@ def plan(budget: Budget) -> list[Cell]:
                             cell = Cell(variant.name, backend, layout, view, demos, seed)
                             if budget.runs_in(cell.row, cell.column):
                                 cells.append(cell)
-    return sorted(cells, key=lambda c: (c.seed, -c.demos, c.layout != "moved"))
+    return sorted(cells, key=lambda c: (c.row in restricted, c.seed, -c.demos, c.layout != "moved"))
 
 
 def record_datasets(budget: Budget, layout: Layout, workers: int) -> None:
@@ -193,31 +198,45 @@ def _evaluate(cell: Cell, budget: Budget, layout: Layout, device: str, threads: 
 
 
 def run_cell(
-    cell: Cell, budget: Budget, layout: Layout, backend: BackendInfo | None, device: str, threads: int
+    cell: Cell,
+    budget: Budget,
+    layout: Layout,
+    backend: BackendInfo | None,
+    device: str,
+    threads: int,
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
 ) -> dict:
-    """Train and evaluate one cell from scratch (an unfinished earlier attempt is removed first)."""
-    run = layout.run(cell)
-    if run.exists():
-        shutil.rmtree(run)
-    run.mkdir(parents=True)
+    """Train and evaluate one cell: from its last checkpoint where an interrupted run of the same training
+    command left one (`resume.py`), else from scratch (anything an earlier attempt left is removed first)."""
     data = layout.data(cell.layout, cell.view)
     steps = budget.training_steps(frames_in(data, training_episodes(cell, budget)))
-    train = train_command(cell, budget, data, run / "train", device, steps)
+    train = train_command(cell, budget, data, layout.run(cell) / "train", device, steps, checkpoint_every)
     train += backend.flags if backend else []
-    start = time.monotonic()
-    train_log = _run_logged(train, run / "train.log", threads)
-    train_seconds = time.monotonic() - start
+    training = CellTraining(layout.run(cell), train)
+    done = training.resume_point()
+    if done is None:
+        training.start_afresh()
+        done = 0
+    else:
+        logging.info("%s: resuming its training from the checkpoint at step %d of %d", cell.key, done, steps)
+        training.close_interrupted(done)
+    if done < steps:
+        command, log = training.begin(done)
+        _run_logged(command, log, threads)
+        training.finish(steps)
+    training.prune()
     per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
     checkpoint = _checkpoint(layout, cell)
     record = cell_record(
         cell,
         per_task,
         steps=steps,
-        train_seconds=round(train_seconds, 1),
+        train_seconds=training.seconds(),
+        resumed_from=training.resumed_from(),
         eval_seconds=eval_seconds,
         positions=box_sensitivity(checkpoint),
-        final_loss=final_loss(train_log),
-        train_samples_per_s=train_throughput(train_log, budget.batch_size),
+        final_loss=final_loss(training.log()),
+        train_samples_per_s=train_throughput(training.log(), budget.batch_size),
         commands={"train": " ".join(train), "eval": " ".join(evaluate)},
         checkpoint=str(checkpoint),
         code=provenance(),
@@ -235,6 +254,7 @@ def reevaluate_cell(record: dict, cell: Cell, budget: Budget, layout: Layout, de
     training measured; `evaluated_by` names the code that evaluated it, `code` still the code that trained it."""
     per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
     kept = {name: record[name] for name in TRAINING_FIELDS}
+    kept["resumed_from"] = record.get("resumed_from", [])  # records from before resuming never resumed
     commands = {"train": record["commands"]["train"], "eval": " ".join(evaluate)}
     renewed = cell_record(cell, per_task, eval_seconds=eval_seconds, commands=commands, **kept)
     renewed["evaluated_by"] = provenance()
@@ -258,6 +278,7 @@ def run_benchmark(
     device: str = "cpu",
     models: dict[str, str] | None = None,
     cells: Path | None = None,
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
 ) -> list[str]:
     """Run (or resume) every cell of this shard; the keys of the cells that failed (already logged)."""
     out = Path(out)
@@ -294,7 +315,9 @@ def run_benchmark(
                 logging.info("%s was evaluated on other seeds: evaluating its checkpoint again", cell.key)
                 job = pool.submit(reevaluate_cell, stale, cell, budget, layout, device, threads)
             else:  # new, or stale without its checkpoint on this machine: trained again
-                job = pool.submit(run_cell, cell, budget, layout, backends.get(cell.backend), device, threads)
+                job = pool.submit(
+                    run_cell, cell, budget, layout, backends.get(cell.backend), device, threads, checkpoint_every
+                )
             futures[job] = cell
         for future in as_completed(futures):
             cell = futures[future]
