@@ -10,6 +10,16 @@ benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/chunks \\
         --train-flag=--policy.chunk_size=10 --train-flag=--policy.n_action_steps=1 \\
         --train-flag=--policy.temporal_ensemble_coeff=0.01
+    # the learning rate decayed to 1 % over the run (cosine) instead of the preset's constant 1e-4
+    .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/cosine \\
+        --train-flag=--use_policy_training_preset=false --train-flag=--optimizer.type=adamw_fused \\
+        --train-flag=--optimizer.lr=1e-4 --train-flag=--optimizer.weight_decay=1e-4 \\
+        --train-flag=--scheduler.type=cosine_decay_with_warmup --train-flag=--scheduler.num_warmup_steps=0 \\
+        --train-flag=--scheduler.num_decay_steps=1000000000 --train-flag=--scheduler.peak_lr=1e-4 \\
+        --train-flag=--scheduler.decay_lr=1e-6
+    # any remedy on all five tasks: the standard grid's plain fixed/25 cell with that one change
+    .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/chunks5 \\
+        --tasks slide_cabinet,hinge_cabinet,light_switch,bottom_burner,microwave --train-flag=...
 
 Each folder is one probe (a rerun resumes it, other settings are refused, another `--seed` adds a cell); the
 per-task success rates are printed and kept in OUT/results.json with the commands that produced them.
