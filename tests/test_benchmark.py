@@ -304,17 +304,19 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
 
 def test_an_interrupted_cell_resumes_from_its_last_checkpoint(tmp_path):
     """A cell killed after its first checkpoint trains on from it with LeRobot's `--resume=true` on the next
-    run (its record says so); one killed after training, during evaluation, is evaluated without training."""
+    run (its record says so); one killed after training, during evaluation, is evaluated without training.
+    An OCI cell, so the resumed run also rebuilds the MLLM step of the preprocessor from the checkpoint."""
     import subprocess
     import threading
     import time
 
     from lerobot_oci.benchmark.resume import CellTraining
-    from lerobot_oci.benchmark.runner import CellFailed, Layout, record_datasets, run_cell
+    from lerobot_oci.benchmark.runner import CellFailed, Layout, prepare_backends, record_datasets, run_cell
 
-    budget = _budget(variants=("plain",), steps=40)
+    budget = _budget(variants=("oci",), backends=("tiny",), steps=40)
     layout = Layout(tmp_path / "bench")
     record_datasets(budget, layout, workers=1)
+    tiny = prepare_backends(budget, layout, {})["tiny"]
     (cell,) = plan(budget)
     checkpoints = layout.run(cell) / "train" / "checkpoints"
 
@@ -326,18 +328,18 @@ def test_an_interrupted_cell_resumes_from_its_last_checkpoint(tmp_path):
     killer = threading.Thread(target=kill_after_the_first_checkpoint)
     killer.start()
     with pytest.raises(CellFailed):
-        run_cell(cell, budget, layout, None, "cpu", threads=1, checkpoint_every=10)
+        run_cell(cell, budget, layout, tiny, "cpu", threads=1, checkpoint_every=10)
     killer.join()
     assert (checkpoints / "last").resolve().name == "000010", "killed before its second checkpoint"
 
-    record = run_cell(cell, budget, layout, None, "cpu", threads=1, checkpoint_every=10)
+    record = run_cell(cell, budget, layout, tiny, "cpu", threads=1, checkpoint_every=10)
     assert record["resumed_from"] == [10] and record["steps"] == 40 and record["train_seconds"] > 0
     assert "Resuming data order" in (layout.run(cell) / "train-from-10.log").read_text(), "LeRobot's resume ran"
     assert [p.name for p in checkpoints.iterdir() if p.name != "last"] == ["000040"], "earlier checkpoints go"
 
     weights = checkpoints / "last" / "pretrained_model" / "model.safetensors"
     trained_at = weights.stat().st_mtime_ns
-    again = run_cell(cell, budget, layout, None, "cpu", threads=1, checkpoint_every=10)
+    again = run_cell(cell, budget, layout, tiny, "cpu", threads=1, checkpoint_every=10)
     assert weights.stat().st_mtime_ns == trained_at, "a finished training is not run again"
     assert again["resumed_from"] == [10] and again["train_seconds"] == record["train_seconds"]
     other = CellTraining(layout.run(cell), [*json.loads((layout.run(cell) / "train_command.json").read_text()), "-x"])
