@@ -20,6 +20,16 @@ COMMAND_FILE = "train_command.json"
 ATTEMPTS_FILE = "train_attempts.json"
 
 
+def checkpoints_in(run: Path) -> Path:
+    """Where `lerobot-train --output_dir=RUN/train` keeps its checkpoints (`last` the newest complete one)."""
+    return run / "train" / "checkpoints"
+
+
+def last_model(run: Path) -> Path:
+    """The newest complete checkpoint's policy folder (what `lerobot-eval --policy.path` and a resume read)."""
+    return checkpoints_in(run) / "last" / "pretrained_model"
+
+
 @dataclass
 class CellTraining:
     """The training of one cell in its run folder: the command, the checkpoints and each attempt at it."""
@@ -29,7 +39,7 @@ class CellTraining:
 
     @property
     def checkpoints(self) -> Path:
-        return self.folder / "train" / "checkpoints"
+        return checkpoints_in(self.folder)
 
     def resume_point(self) -> int | None:
         """The step of the last checkpoint a run of this same command left, or None: start afresh."""
@@ -53,13 +63,13 @@ class CellTraining:
     def _save(self, attempts: list[dict]) -> None:
         (self.folder / ATTEMPTS_FILE).write_text(json.dumps(attempts, indent=1))
 
-    def close_interrupted(self, step: int) -> None:
-        """An attempt killed after the checkpoint at `step` counts until that checkpoint was written (not at
-        all if the checkpoint is older: it was killed before writing one)."""
+    def close_interrupted(self) -> None:
+        """An attempt killed after the last checkpoint counts until that checkpoint was written (not at all if
+        the checkpoint is older: it was killed before writing one)."""
         attempts = self._attempts()
         if attempts and "ended" not in attempts[-1]:
             written = (self.checkpoints / "last").resolve().stat().st_mtime
-            attempts[-1].update(ended=max(written, attempts[-1]["started"]), to_step=step)
+            attempts[-1]["ended"] = max(written, attempts[-1]["started"])
             self._save(attempts)
 
     def _log_path(self, from_step: int) -> Path:
@@ -70,13 +80,13 @@ class CellTraining:
         self._save([*self._attempts(), {"from_step": from_step, "started": time.time()}])
         if from_step == 0:
             return self.command, self._log_path(0)
-        config = self.checkpoints / "last" / "pretrained_model" / "train_config.json"
+        config = last_model(self.folder) / "train_config.json"
         return [self.command[0], f"--config_path={config}", "--resume=true"], self._log_path(from_step)
 
-    def finish(self, steps: int) -> None:
+    def finish(self) -> None:
         """The attempt that reached the last step ended now."""
         attempts = self._attempts()
-        attempts[-1].update(ended=time.time(), to_step=steps)
+        attempts[-1]["ended"] = time.time()
         self._save(attempts)
 
     def prune(self) -> None:

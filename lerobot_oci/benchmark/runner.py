@@ -32,7 +32,7 @@ from lerobot_oci.benchmark.cells import (
 )
 from lerobot_oci.benchmark.performance import train_throughput
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.resume import CellTraining
+from lerobot_oci.benchmark.resume import CellTraining, last_model
 from lerobot_oci.benchmark.sensitivity import box_sensitivity
 from lerobot_oci.benchmark.variants import backends_for, resolve_variants
 
@@ -181,7 +181,7 @@ def _run_logged(command: list[str], log: Path, threads: int) -> str:
 
 
 def _checkpoint(layout: Layout, cell: Cell) -> Path:
-    return layout.run(cell) / "train" / "checkpoints" / "last" / "pretrained_model"
+    return last_model(layout.run(cell))
 
 
 def _evaluate(cell: Cell, budget: Budget, layout: Layout, device: str, threads: int) -> tuple[dict, float, list[str]]:
@@ -219,14 +219,15 @@ def run_cell(
         done = 0
     else:
         logging.info("%s: resuming its training from the checkpoint at step %d of %d", cell.key, done, steps)
-        training.close_interrupted(done)
+        training.close_interrupted()
     if done < steps:
         command, log = training.begin(done)
         _run_logged(command, log, threads)
-        training.finish(steps)
+        training.finish()
     training.prune()
     per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
     checkpoint = _checkpoint(layout, cell)
+    train_log = training.log()
     record = cell_record(
         cell,
         per_task,
@@ -235,8 +236,8 @@ def run_cell(
         resumed_from=training.resumed_from(),
         eval_seconds=eval_seconds,
         positions=box_sensitivity(checkpoint),
-        final_loss=final_loss(training.log()),
-        train_samples_per_s=train_throughput(training.log(), budget.batch_size),
+        final_loss=final_loss(train_log),
+        train_samples_per_s=train_throughput(train_log, budget.batch_size),
         commands={"train": " ".join(train), "eval": " ".join(evaluate)},
         checkpoint=str(checkpoint),
         code=provenance(),
