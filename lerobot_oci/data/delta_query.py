@@ -1,0 +1,55 @@
+"""Action chunks read without decoding the images of every chunk row: a backport of LeRobot PR #4314.
+
+LeRobot 0.6.1 answers a `delta_timestamps` query (the 10 future actions of a chunked policy) with
+`hf_dataset[key][rows]`. Its datasets carry a custom transform (`hf_transform_to_torch`), and since datasets 4.4
+a custom transform turns that column read into a read of whole rows, so every chunk row's embedded camera PNG is
+decoded and thrown away: 7.5 ms a sample against 1.0 ms without chunks on a Kitchen recording, which made a
+chunked training cell data-bound on two cores. LeRobot 0.7 reads each key through a cached single-column view
+(`DatasetReader._column_view`); this module gives 0.6.1's reader the same, with identical outputs (the
+transform is column-wise). It does nothing on a LeRobot that has the fix, so it can go when the pin moves.
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.datasets.dataset_reader import DatasetReader
+
+
+def _column_view(reader: DatasetReader, key: str):
+    """`reader.hf_dataset` projected on `key` (zero-copy), cached until the dataset or its transform changes."""
+    hf_dataset = reader.hf_dataset
+    transform = hf_dataset.format["format_kwargs"].get("transform")
+    cache = reader.__dict__.get("_oci_column_views")
+    if cache is None or cache[0] is not hf_dataset or cache[1] is not transform:
+        cache = (hf_dataset, transform, {})
+        reader._oci_column_views = cache
+    views = cache[2]
+    if key not in views:
+        views[key] = hf_dataset.select_columns(key)
+    return views[key]
+
+
+def query_hf_dataset(reader: DatasetReader, query_indices: dict[str, list[int]]) -> dict:
+    """LeRobot 0.6.1's `DatasetReader._query_hf_dataset` (same keys, rows and tensors), one column read per key."""
+    result: dict = {}
+    for key, q_idx in query_indices.items():
+        if key in reader._meta.video_keys:
+            continue  # video frames are decoded from the videos, by timestamp
+        relative_indices = (
+            q_idx
+            if reader._absolute_to_relative_idx is None
+            else [reader._absolute_to_relative_idx[idx] for idx in q_idx]
+        )
+        result[key] = torch.stack(_column_view(reader, key)[relative_indices][key])
+    return result
+
+
+def install_column_delta_queries() -> bool:
+    """Give LeRobot's dataset reader the single-column delta query, unless its own version already has one.
+
+    Returns whether it is installed. LeRobot's data-loader workers fork (Linux) from the process that called
+    this, so they inherit it."""
+    if hasattr(DatasetReader, "_column_view"):  # LeRobot >= 0.7 reads delta keys column by column itself
+        return False
+    DatasetReader._query_hf_dataset = query_hf_dataset
+    return True
