@@ -1,8 +1,10 @@
 """The backported chunk query (LeRobot PR #4314): the same action chunks and padding as the definition, read
-without decoding the images of the chunk's rows, and installed by the entry module LeRobot's CLIs import."""
+without decoding the images of the chunk's rows, installed by the entry module LeRobot's CLIs import and in
+the spawned processes a dataset is pickled to (LeRobot's data-loader workers)."""
 
 from __future__ import annotations
 
+import pickle
 import subprocess
 import sys
 
@@ -31,6 +33,7 @@ def dataset_root(tmp_path_factory):
 def chunked(dataset_root, monkeypatch):
     """The dataset as a chunked policy's training loads it, with the backport installed for this test only."""
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._query_hf_dataset)
+    monkeypatch.setattr(DatasetReader, "__reduce_ex__", DatasetReader.__reduce_ex__)
     assert install_column_delta_queries()
     chunk = {ACTION: [d / FPS for d in range(CHUNK)]}
     return LeRobotDataset("local/oci_tiny", root=dataset_root, delta_timestamps=chunk)
@@ -56,6 +59,23 @@ def test_a_chunk_decodes_only_its_own_frames_images(chunked, monkeypatch):
     for index in range(N_FRAMES):
         chunked[index]
     assert len(decoded) == N_FRAMES * 2, "one decode per camera and sample, none for the chunk's rows"
+
+
+def test_a_spawned_worker_that_unpickles_the_dataset_reads_through_it_too(chunked):
+    # What a spawned data-loader worker does: a fresh interpreter, no plugin imported, the dataset by pickle.
+    worker = (
+        "import pickle, sys\n"
+        "dataset = pickle.load(sys.stdin.buffer)\n"
+        "from lerobot.datasets.dataset_reader import DatasetReader\n"
+        "print(DatasetReader._query_hf_dataset.__module__)\n"
+        "print(dataset[4]['action'].tolist())"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", worker], input=pickle.dumps(chunked), capture_output=True, check=True
+    )
+    module, chunk = result.stdout.decode().splitlines()[-2:]
+    assert module == "lerobot_oci.data.delta_query"
+    assert chunk == str(chunked[4][ACTION].tolist())
 
 
 def test_it_stays_out_of_a_lerobot_that_reads_columns_itself(monkeypatch):

@@ -44,12 +44,24 @@ def query_hf_dataset(reader: DatasetReader, query_indices: dict[str, list[int]])
     return result
 
 
-def install_column_delta_queries() -> bool:
-    """Give LeRobot's dataset reader the single-column delta query, unless its own version already has one.
+def _restored_reader() -> DatasetReader:
+    """An empty reader for pickle to fill, in a process that unpickles one: LeRobot's data-loader workers are
+    spawned (`--dataloader_multiprocessing_context=spawn`, its default) and import nothing of the plugin, so
+    the single-column query is installed there as the dataset arrives."""
+    install_column_delta_queries()
+    return DatasetReader.__new__(DatasetReader)
 
-    Returns whether it is installed. LeRobot's data-loader workers fork (Linux) from the process that called
-    this, so they inherit it."""
+
+def _reduce_reader(reader: DatasetReader, protocol: int) -> tuple:
+    """Pickle a reader as its attributes, restored by `_restored_reader` (the column views are rebuilt there)."""
+    return _restored_reader, (), {k: v for k, v in reader.__dict__.items() if k != "_oci_column_views"}
+
+
+def install_column_delta_queries() -> bool:
+    """Give LeRobot's dataset reader the single-column delta query, in this process and in every process a
+    reader is pickled to, unless its own version already has one. Returns whether it is installed."""
     if hasattr(DatasetReader, "_column_view"):  # LeRobot >= 0.7 reads delta keys column by column itself
         return False
     DatasetReader._query_hf_dataset = query_hf_dataset
+    DatasetReader.__reduce_ex__ = _reduce_reader
     return True
