@@ -2,7 +2,7 @@
 benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule, the evaluation seeds from
 `EVAL_SEED` checked against the recording), with the remedy as a setting:
 
-    # the control: plain, the bottom burner and the microwave, 25 clean demonstrations each, fixed layout
+    # the control: plain, single-step, the bottom burner and the microwave, 25 clean demonstrations each, fixed
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/clean
     # DART-style demonstrations: the arm executed the expert's action plus N(0, 0.05) while recording
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/dart005 --action-noise 0.05
@@ -20,6 +20,9 @@ benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule
     # any remedy on all five tasks: the standard grid's plain fixed/25 cell with that one change
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/chunks5 \\
         --tasks slide_cabinet,hinge_cabinet,light_switch,bottom_burner,microwave --train-flag=...
+
+`--train-flag`s replace the standard budget's own (its action chunks), so a probe without one trains the
+paper's single-step head: the control the remedies were measured against.
 
 Each folder is one probe (a rerun resumes it, other settings are refused, another `--seed` adds a cell); the
 per-task success rates are printed and kept in OUT/results.json with the commands that produced them.

@@ -113,6 +113,19 @@ def test_a_variants_train_command_gives_the_policy_its_name_says(variant, backen
     assert (*settings, policy.use_absolute_position, policy.use_relative_position) == expected
 
 
+def test_every_standard_cell_predicts_ensembled_ten_step_chunks():
+    """The standard recipe (README, "The long tasks on their own"): every row, baseline and ablations alike."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from lerobot_oci.benchmark.cells import train_command
+
+    for cell in plan(BUDGETS["standard"]):
+        command = train_command(cell, BUDGETS["standard"], Path("/data"), Path("/out"), "cpu", 10, 500)
+        policy = draccus.parse(TrainPipelineConfig, args=command[1:]).policy
+        assert (policy.chunk_size, policy.n_action_steps, policy.temporal_ensemble_coeff) == (10, 1, 0.01), cell.key
+
+
 def test_a_record_names_its_command_as_a_person_would_type_it_again():
     assert command_line(["/x/.venv/bin/lerobot-oci", "benchmark", "--budget", "quick"]) == (
         "lerobot-oci benchmark --budget quick"

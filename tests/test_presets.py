@@ -23,6 +23,8 @@ SAME_AS_THE_BENCHMARK = (
     "use_amp",
     "cache_image_features",
     "chunk_size",
+    "n_action_steps",
+    "temporal_ensemble_coeff",
 )
 
 

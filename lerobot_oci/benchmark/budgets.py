@@ -5,15 +5,17 @@ variants (five cells with the two backends) and 1000 training steps, so its numb
 says so. `standard` is the smallest grid that can tell OCI from plain: the left view, both layouts, 10 and 25
 demonstrations, three seeds, 20 evaluation episodes per task, `plain` and `oci[tiny]` in every column and the
 ablations and the oracle in `moved/25`; each cell trains a fixed number of epochs (the steps rule) in
-fp32. `full` is the protocol (both views, every variant, 50 evaluation episodes per task): weeks of CPU, a
-day or two on a GPU. Every budget runs cell by cell (each finished cell is saved; a rerun skips it;
-`--workers` and `--shard` split the grid).
+fp32, every row with action chunks (`ACTION_CHUNKS`). `full` is the protocol (both views, every variant, 50
+evaluation episodes per task): weeks of CPU, a day or two on a GPU. Every budget runs cell by cell (each
+finished cell is saved; a rerun skips it; `--workers` and `--shard` split the grid).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from lerobot_oci.benchmark.variants import ACTION_CHUNKS
 
 LAYOUT_NOISE = {"fixed": 0.0, "moved": 0.05}
 
@@ -113,6 +115,10 @@ BUDGETS = {
         epochs=STANDARD_EPOCHS,
         batch_size=64,
         eval_episodes=20,
+        # Every row predicts 10-step chunks with temporal ensembling: in five-task plain fixed/25 cells the single-step
+        # head reached 49 % (microwave 10 %), chunks 76 % (95 %); the errors that compound along the long tasks' arcs
+        # are what the averaged chunks repair (README, "The long tasks on their own").
+        train_flags=ACTION_CHUNKS,
         # No --policy.use_amp: bf16 autocast pays only on CPUs with native bf16 (AMX); on one without it a step
         # was 2.5x slower (1379 vs 547 ms), and fp32 computes the same numbers on every machine a cell may run on.
     ),

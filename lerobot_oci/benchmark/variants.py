@@ -45,6 +45,9 @@ class Variant:
 
 _OCI = {"uses_mllm": True, "feature_reuse": True}
 
+ACTION_CHUNKS = ("--policy.chunk_size=10", "--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01")
+"""10-step action chunks, a new one each step, averaged with ACT's temporal ensembling (ACT's coefficient)."""
+
 VARIANTS: dict[str, Variant] = {
     v.name: v
     for v in (
@@ -76,7 +79,7 @@ VARIANTS: dict[str, Variant] = {
             "oci_chunks",
             "OCI + action chunks, temporal ensembling",
             "beyond",
-            ("--policy.chunk_size=10", "--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01"),
+            ACTION_CHUNKS,
             **_OCI,
         ),
         Variant(
