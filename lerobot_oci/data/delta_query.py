@@ -11,22 +11,36 @@ transform is column-wise). It does nothing on a LeRobot that has the fix, so it 
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
+import datasets
 import torch
 from lerobot.datasets.dataset_reader import DatasetReader
 
+CACHE = "_oci_column_views"
+"""The reader attribute that holds its `ColumnViews` (left out when the reader is pickled)."""
 
-def _column_view(reader: DatasetReader, key: str):
-    """`reader.hf_dataset` projected on `key` (zero-copy), cached until the dataset or its transform changes."""
+
+@dataclass
+class ColumnViews:
+    """A reader's single-column views, valid while its `hf_dataset` and that dataset's transform stay the same."""
+
+    source: datasets.Dataset
+    transform: object
+    views: dict[str, datasets.Dataset] = field(default_factory=dict)
+
+
+def _column_view(reader: DatasetReader, key: str) -> datasets.Dataset:
+    """`reader.hf_dataset` projected on `key` (zero-copy; the transform comes along), cached on the reader."""
     hf_dataset = reader.hf_dataset
     transform = hf_dataset.format["format_kwargs"].get("transform")
-    cache = reader.__dict__.get("_oci_column_views")
-    if cache is None or cache[0] is not hf_dataset or cache[1] is not transform:
-        cache = (hf_dataset, transform, {})
-        reader._oci_column_views = cache
-    views = cache[2]
-    if key not in views:
-        views[key] = hf_dataset.select_columns(key)
-    return views[key]
+    cache = reader.__dict__.get(CACHE)
+    if cache is None or cache.source is not hf_dataset or cache.transform is not transform:
+        cache = ColumnViews(hf_dataset, transform)
+        setattr(reader, CACHE, cache)
+    if key not in cache.views:
+        cache.views[key] = hf_dataset.select_columns(key)
+    return cache.views[key]
 
 
 def query_hf_dataset(reader: DatasetReader, query_indices: dict[str, list[int]]) -> dict:
@@ -54,7 +68,7 @@ def _restored_reader() -> DatasetReader:
 
 def _reduce_reader(reader: DatasetReader, protocol: int) -> tuple:
     """Pickle a reader as its attributes, restored by `_restored_reader` (the column views are rebuilt there)."""
-    return _restored_reader, (), {k: v for k, v in reader.__dict__.items() if k != "_oci_column_views"}
+    return _restored_reader, (), {k: v for k, v in reader.__dict__.items() if k != CACHE}
 
 
 def install_column_delta_queries() -> bool:
