@@ -29,14 +29,15 @@ def dataset_root(tmp_path_factory):
     return root
 
 
-@pytest.fixture
-def chunked(dataset_root, monkeypatch):
-    """The dataset as a chunked policy's training loads it, with the backport installed for this test only."""
+@pytest.fixture(params=[None, [1]], ids=["every episode", "the second episode only"])
+def chunked(dataset_root, monkeypatch, request):
+    """The dataset as a chunked policy's training loads it, with the backport installed for this test only;
+    also as `--dataset.episodes` selects a part of it (a 10-demo cell), where rows are renumbered."""
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._query_hf_dataset)
     monkeypatch.setattr(DatasetReader, "__reduce_ex__", DatasetReader.__reduce_ex__)
     assert install_column_delta_queries()
     chunk = {ACTION: [d / FPS for d in range(CHUNK)]}
-    return LeRobotDataset("local/oci_tiny", root=dataset_root, delta_timestamps=chunk)
+    return LeRobotDataset("local/oci_tiny", root=dataset_root, episodes=request.param, delta_timestamps=chunk)
 
 
 def test_chunks_and_padding_are_the_recorded_actions_of_the_next_frames(chunked, dataset_root):
