@@ -1,13 +1,14 @@
 """Print OCI's cost on this machine at the Kitchen benchmark's settings: the training step, `select_action`,
 and the Kitchen env's render and physics step beside it.
 
-    .venv/bin/python examples/benchmark_policy.py [--amp] [--no-feature-reuse] [--views 1] [--batch 64]
+    .venv/bin/python examples/benchmark_policy.py [--amp] [--no-feature-reuse] [--msc-to-head-width] [--views 1]
 
 Defaults are a benchmark cell's: one 128 px view, 9-d state and action, batch 64, feature reuse on the `tiny`
 MLLM's embedding (8 tokens of width 192; random values stand in for it, which is all the policy sees), the
 five tasks' augmented instructions, the frozen trunk's features cached (warm, as after the first epoch) and
 the config's optimizer preset. `--amp` runs the step under bf16 autocast, as `lerobot-train
---policy.use_amp=true` does on a CPU. The MLLM itself is not part of these figures.
+--policy.use_amp=true` does on a CPU; `--msc-to-head-width` times the leaner network of that switch
+(`--policy.msc_to_head_width=true`). The MLLM itself is not part of these figures.
 
 To compare with an older commit in one run, point PYTHONPATH at a worktree of it:
     git worktree add /tmp/before f949f70
@@ -61,6 +62,8 @@ def _config(args: argparse.Namespace) -> OCIConfig:
         device="cpu",
         use_feature_reuse=args.feature_reuse,  # on the default `tiny` MLLM's width
         cache_image_features=True,
+        # Only when asked for: older commits (the "before" of a comparison) have no such field.
+        **({"msc_to_head_width": True} if args.msc_to_head_width else {}),
     )
 
 
@@ -148,6 +151,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="timed training steps")
     parser.add_argument("--no-feature-reuse", dest="feature_reuse", action="store_false")
     parser.add_argument("--amp", action="store_true", help="bf16 autocast (lerobot's --policy.use_amp=true)")
+    parser.add_argument("--msc-to-head-width", action="store_true", help="the leaner MSC merges (its switch)")
     args = parser.parse_args()
     torch.manual_seed(0)
     config = _config(args)
@@ -164,7 +168,8 @@ def main() -> None:
     print(f"code: {lerobot_oci.__file__}")
     print(
         f"machine: {torch.get_num_threads()} torch threads, cpu; {args.views} view(s) of {args.image_size} px, "
-        f"feature reuse {args.feature_reuse}, bf16 autocast {args.amp}, {trainable / 1e6:.2f} M trainable"
+        f"feature reuse {args.feature_reuse}, bf16 autocast {args.amp}, MSC merged to head width "
+        f"{args.msc_to_head_width}, {trainable / 1e6:.2f} M trainable"
     )
     print(
         f"training step (batch {args.batch}, warm trunk cache): {train['step']:.1f} ms = forward "

@@ -72,6 +72,8 @@ class OCIConfig(PreTrainedConfig):
         tokenizer_max_length: token budget of the (augmented) instruction.
         dim_model: width D' of every token of the multimodal sequence M.
         attention_rates: one down-sampling rate r_i per head of the multi-scale cross-attention.
+        msc_to_head_width: each rate group's MSC merges its runs to its own heads' width instead of
+            dim_model: a leaner network, about half the training step (`feature_reuse.py`).
         temporal_ensemble_coeff: ACT's temporal ensembling of overlapping chunks (needs n_action_steps=1;
             ACT uses 0.01); None executes chunks as they come.
         n_readout_tokens: learned queries that read M for the action head (an MLP needs a fixed-size input).
@@ -118,6 +120,7 @@ class OCIConfig(PreTrainedConfig):
 
     dim_model: int = 256
     attention_rates: tuple[int, ...] = (1, 1, 2, 2, 4, 4, 8, 8)
+    msc_to_head_width: bool = False
     n_readout_tokens: int = 4
     head_hidden_dim: int = 512
     dropout: float = 0.1

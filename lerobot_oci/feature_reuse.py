@@ -11,6 +11,12 @@ We follow the equations: the MLLM's episode-level knowledge asks the current obs
 tokens what matters now. MSC(M, r) merges each run of r neighbouring tokens with an MLP, so heads with
 larger r see a coarser summary and heads with r = 1 keep token-level detail; P is a depth-wise
 convolution along the token axis. The softmax closes before V (the printed equation has a typo).
+
+The paper leaves MSC's output width open. By default each rate group merges its runs to the full width D'
+and W^K, W^V project from there; `merge_to_head_width` merges to the group's own heads' width instead
+(h_i x d_h), which divides the cost of the merges and of W^K, W^V (about 90 % of a block's multiply-adds with
+the ~100 memory tokens of an augmented Kitchen instruction) by the number of rate groups, 4 at the defaults.
+It is a different network, hence a switch (`OCIConfig.msc_to_head_width`) with its own benchmark row.
 """
 
 from __future__ import annotations
@@ -38,14 +44,15 @@ class LayerNormMLP(nn.Module):
 class TokenDownsampler(nn.Module):
     """MSC(M, r): an MLP over each run of `rate` tokens, so a sequence of N tokens becomes N / r."""
 
-    def __init__(self, dim: int, rate: int) -> None:
+    def __init__(self, dim: int, rate: int, out_dim: int | None = None) -> None:
         super().__init__()
         self.rate = rate
-        self.merge = nn.Sequential(nn.Linear(rate * dim, dim), nn.LayerNorm(dim))
+        out_dim = dim if out_dim is None else out_dim
+        self.merge = nn.Sequential(nn.Linear(rate * dim, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, masked_tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         """(B, N, D) tokens already zeroed where invalid, (B, N) bool, N a multiple of the rate ->
-        (B, N/r, D) and which merged tokens hold any valid one."""
+        (B, N/r, out_dim) and which merged tokens hold any valid one."""
         b, n, d = masked_tokens.shape
         merged = self.merge(masked_tokens.reshape(b, n // self.rate, self.rate * d))
         return merged, valid.reshape(b, -1, self.rate).any(-1)
@@ -58,7 +65,14 @@ class MultiScaleCrossAttention(nn.Module):
     depth-wise convolution P added to V (V = V + P(V)).
     """
 
-    def __init__(self, dim: int, rates: tuple[int, ...], dropout: float = 0.0, conv_kernel: int = 3) -> None:
+    def __init__(
+        self,
+        dim: int,
+        rates: tuple[int, ...],
+        dropout: float = 0.0,
+        conv_kernel: int = 3,
+        merge_to_head_width: bool = False,
+    ) -> None:
         super().__init__()
         if dim % len(rates):
             raise ValueError(f"dim_model {dim} is not divisible by the {len(rates)} attention heads")
@@ -68,8 +82,14 @@ class MultiScaleCrossAttention(nn.Module):
         self.run_length = math.lcm(*rates)
         self.rate_groups = sorted({r: rates.count(r) for r in rates}.items())
         self.q_proj = nn.Linear(dim, dim)
-        self.downsample = nn.ModuleList(TokenDownsampler(dim, r) for r, _ in self.rate_groups)
-        self.kv_proj = nn.ModuleList(nn.Linear(dim, 2 * h * self.head_dim) for _, h in self.rate_groups)
+        # Each group's merged width: D', or its own heads' width h x d_h (see the module docstring).
+        widths = [h * self.head_dim if merge_to_head_width else dim for _, h in self.rate_groups]
+        self.downsample = nn.ModuleList(
+            TokenDownsampler(dim, r, width) for (r, _), width in zip(self.rate_groups, widths, strict=True)
+        )
+        self.kv_proj = nn.ModuleList(
+            nn.Linear(width, 2 * h * self.head_dim) for (_, h), width in zip(self.rate_groups, widths, strict=True)
+        )
         self.value_conv = nn.ModuleList(
             nn.Conv1d(
                 h * self.head_dim,
@@ -118,11 +138,11 @@ class MultiScaleCrossAttention(nn.Module):
 class CrossAttentionBlock(nn.Module):
     """Pre-norm residual block: multi-scale cross-attention from queries to memory, then a feed-forward."""
 
-    def __init__(self, dim: int, rates: tuple[int, ...], dropout: float) -> None:
+    def __init__(self, dim: int, rates: tuple[int, ...], dropout: float, merge_to_head_width: bool = False) -> None:
         super().__init__()
         self.norm_q = nn.LayerNorm(dim)
         self.norm_m = nn.LayerNorm(dim)
-        self.attention = MultiScaleCrossAttention(dim, rates, dropout)
+        self.attention = MultiScaleCrossAttention(dim, rates, dropout, merge_to_head_width=merge_to_head_width)
         self.norm_ff = nn.LayerNorm(dim)
         self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
 
@@ -134,10 +154,12 @@ class CrossAttentionBlock(nn.Module):
 class FeatureReuse(nn.Module):
     """E' = LN-MLP(E_mllm), then E' queries the multimodal tokens M through multi-scale cross-attention."""
 
-    def __init__(self, mllm_dim: int, dim: int, rates: tuple[int, ...], dropout: float) -> None:
+    def __init__(
+        self, mllm_dim: int, dim: int, rates: tuple[int, ...], dropout: float, merge_to_head_width: bool = False
+    ) -> None:
         super().__init__()
         self.ln_mlp = LayerNormMLP(mllm_dim, dim)
-        self.block = CrossAttentionBlock(dim, rates, dropout)
+        self.block = CrossAttentionBlock(dim, rates, dropout, merge_to_head_width)
 
     def forward(self, mllm_embedding: Tensor, tokens: Tensor, tokens_valid: Tensor) -> Tensor:
         """(B, Ne, D) embedding tokens, (B, N, D') M -> (B, Ne, D')."""

@@ -106,9 +106,11 @@ class OCIPolicy(PreTrainedPolicy):
                 nn.init.trunc_normal_(p, std=0.02)
 
         self.readout_queries = nn.Parameter(torch.randn(1, config.n_readout_tokens, dim) * 0.02)
-        self.readout = CrossAttentionBlock(dim, config.attention_rates, config.dropout)
+        self.readout = CrossAttentionBlock(dim, config.attention_rates, config.dropout, config.msc_to_head_width)
         self.feature_reuse = (
-            FeatureReuse(config.mllm_embedding_dim, dim, config.attention_rates, config.dropout)
+            FeatureReuse(
+                config.mllm_embedding_dim, dim, config.attention_rates, config.dropout, config.msc_to_head_width
+            )
             if config.use_feature_reuse
             else None
         )

@@ -39,10 +39,10 @@ def _policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object, object]:
     return OCIPolicy(config), preprocessor, postprocessor
 
 
-def _feature_reuse_policy(tiny_t5) -> tuple[OCIPolicy, object]:
+def _feature_reuse_policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object]:
     """OCI with feature reuse, and the plain pipeline's preprocessor: the same tokens and images, and no MLLM
     call, so each test hands the policy the embedding it wants."""
-    policy, _, _ = _policy(tiny_t5, **TINY_MLLM)
+    policy, _, _ = _policy(tiny_t5, **TINY_MLLM, **overrides)
     plain, _ = make_oci_pre_post_processors(OCIConfig(**tiny_config_kwargs(tiny_t5)), STATS)
     return policy, plain
 
@@ -89,10 +89,11 @@ def test_text_encoder_runs_once_per_episode(tiny_t5):
     assert len(calls) == 4
 
 
-def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5):
+@pytest.mark.parametrize("msc_to_head_width", [False, True])
+def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5, msc_to_head_width):
     """The policy cuts the batch's all-padding tail of instruction tokens; a row alone (cut short) and beside
-    a row that fills the token budget (not cut at all) must get the same action."""
-    policy, preprocessor = _feature_reuse_policy(tiny_t5)
+    a row that fills the token budget (not cut at all) must get the same action, with either MSC width."""
+    policy, preprocessor = _feature_reuse_policy(tiny_t5, msc_to_head_width=msc_to_head_width)
     short, long = "open the microwave", " ".join(["slide the cabinet door"] * 20)
     alone = preprocessor(raw_batch(batch_size=1, tasks=[short]))
     paired = preprocessor(raw_batch(batch_size=1, tasks=[long]))

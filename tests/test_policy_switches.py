@@ -1,14 +1,18 @@
 """The benchmark's policy switches: camera choice, no language (R3M-style), the trunk's feature cache,
-last-stage fine-tuning, DrQ random shift and ACT's temporal ensembling."""
+last-stage fine-tuning, DrQ random shift, ACT's temporal ensembling and the leaner MSC merges."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from conftest import raw_batch, tiny_config_kwargs
+from conftest import TINY_MLLM_WIDTH, raw_batch, tiny_config_kwargs
 
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
 from lerobot_oci.augmentation import random_shift
+from lerobot_oci.constants import OBS_MLLM_EMBEDDING
+from lerobot_oci.mllm import MLLMConfig
+
+TINY_MLLM = {"augment_instruction": True, "mllm": MLLMConfig(backend="tiny")}
 
 STATS = {
     "observation.state": {"mean": torch.zeros(9), "std": torch.ones(9)},
@@ -104,3 +108,21 @@ def test_temporal_ensembling_averages_the_chunks_predicted_for_a_step(tiny_t5):
     torch.testing.assert_close(actions[2], (chunks[0][:, 2] + chunks[1][:, 1] + chunks[2][:, 0]) / 3)
     with pytest.raises(ValueError, match="needs n_action_steps=1"):
         OCIConfig(**tiny_config_kwargs(tiny_t5), chunk_size=3, n_action_steps=2, temporal_ensemble_coeff=0.01)
+
+
+@pytest.mark.parametrize("msc_to_head_width", [False, True])
+def test_msc_to_head_width_merges_each_rate_group_to_its_own_heads_width(tiny_t5, msc_to_head_width):
+    """The tiny config: D' = 32 and rates (1, 2, 4, 8), so one head of width 32 / 4 = 8 per rate group. Each
+    group's MSC merges a run of r tokens (r x 32 values) to 32 by default, to its head's 8 with the switch, and
+    projects keys and values (2 x 8) from there; both readers of M (readout, feature reuse) follow it."""
+    policy, _ = _policy(tiny_t5, msc_to_head_width=msc_to_head_width, **TINY_MLLM)
+    _, plain = _policy(tiny_t5)  # the same tokens without an MLLM call: the test hands over the embedding
+    merged = 8 if msc_to_head_width else 32
+    for attention in (policy.readout.attention, policy.feature_reuse.block.attention):
+        for rate, down, kv_proj in zip((1, 2, 4, 8), attention.downsample, attention.kv_proj, strict=True):
+            assert down.merge[0].weight.shape == (merged, rate * 32)
+            assert kv_proj.weight.shape == (2 * 8, merged)
+    batch = plain(raw_batch())
+    loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, TINY_MLLM_WIDTH)})
+    loss.backward()
+    assert all(down.merge[0].weight.grad.abs().sum() > 0 for down in policy.readout.attention.downsample)

@@ -94,6 +94,14 @@ VARIANTS: dict[str, Variant] = {
             **_OCI,
         ),
         Variant(
+            "oci_lean",
+            "OCI, MSC merged to head width",
+            "beyond",
+            ("--policy.msc_to_head_width=true",),
+            notes="each rate group's MSC merges to its own heads' width: about half the training step",
+            **_OCI,
+        ),
+        Variant(
             "oci_last_stage",
             "OCI + fine-tuned last trunk stage",
             "beyond",
