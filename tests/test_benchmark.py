@@ -14,7 +14,7 @@ from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes
 from lerobot_oci.benchmark.command import check_budget
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
-from lerobot_oci.benchmark.runner import plan
+from lerobot_oci.benchmark.runner import plan, selected_cells
 from lerobot_oci.benchmark.sensitivity import box_offset, shift_boxes
 
 TINY_POLICY = (
@@ -86,6 +86,26 @@ def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_mov
     assert [c.seed for c in comparison] == sorted(c.seed for c in comparison), "a run cut short has whole seeds"
     assert [c.row for c in cells[:2]] == ["plain", "oci[tiny]"] and cells[0].column == "moved/25", "the first pair"
     assert [c.seed for c in cells[len(comparison) :]] == sorted(c.seed for c in cells[len(comparison) :])
+
+
+def test_rows_run_only_their_own_cells_and_a_row_the_budget_lacks_is_refused(tmp_path, capsys):
+    from lerobot_oci.cli import main
+
+    budget = BUDGETS["standard"]
+    lean = selected_cells(budget, rows=("oci_lean[tiny]",))
+    assert [(c.variant, c.backend, c.column, c.seed) for c in lean] == [
+        ("oci_lean", "tiny", "moved/25", seed) for seed in (0, 1, 2)
+    ]
+    both = selected_cells(budget, rows=("oci_lean[tiny]", "plain"))
+    assert {c.row for c in both} == {"oci_lean[tiny]", "plain"} and len(both) == 3 + 12
+    assert selected_cells(budget, (1, 2), ("oci_lean[tiny]",)) == lean[1::2], "a shard of the chosen rows"
+    assert selected_cells(budget) == plan(budget)
+    with pytest.raises(ValueError, match=r"--rows oci_leen: not a row of the standard budget"):
+        selected_cells(budget, rows=("oci_leen",))
+    assert main(["benchmark", "--budget", "standard", "--out", str(tmp_path / "out"), "--rows", "oci_leen"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.count("\n") == 0 and "its rows: plain, oci[tiny]" in error
+    assert not (tmp_path / "out").exists(), "refused before anything is written"
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,7 @@
 
     lerobot-oci benchmark --budget quick --out outputs/benchmark_quick      # 2 CPU cores, < 1 hour, noisy
     lerobot-oci benchmark --budget full --out outputs/benchmark_full --workers 4 [--shard 0/2] [--device cuda]
+    lerobot-oci benchmark --budget standard --out outputs/benchmark_standard --rows 'oci_lean[tiny]'  # one row
 
 Each finished cell is saved in OUT/cells/ at once; a rerun skips it. The report (OUT/results.{md,png,json})
 is rewritten from every finished cell at the end of a run, or alone with --report-only.
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
@@ -20,7 +22,15 @@ from lerobot_oci.benchmark.cells import Cell, evaluated_as_now, write_result
 from lerobot_oci.benchmark.performance import PERFORMANCE_FILE, performance_report
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.report import write_report
-from lerobot_oci.benchmark.runner import BACKENDS_FILE, BIN, DEFAULT_CHECKPOINT_EVERY, Layout, plan, run_benchmark
+from lerobot_oci.benchmark.runner import (
+    BACKENDS_FILE,
+    BIN,
+    DEFAULT_CHECKPOINT_EVERY,
+    Layout,
+    plan,
+    run_benchmark,
+    unknown_rows,
+)
 
 BUDGET_FILE = "budget.json"
 WRITTEN_BY = "written_by"
@@ -45,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for datasets, runs, cells and the report")
     parser.add_argument("--workers", type=int, default=1, help="cells trained and evaluated in parallel")
     parser.add_argument("--shard", type=_shard, default=(0, 1), help="run only cells i, i+n, ... (i/n)")
+    parser.add_argument(
+        "--rows", nargs="+", default=(), metavar="ROW", help="run only these rows' cells, e.g. 'oci_lean[tiny]'"
+    )
     parser.add_argument("--device", default="cpu", help="the policies' device (cpu, cuda)")
     parser.add_argument(
         "--mllm-model", type=_model_pair, action="append", default=[], help="backend=model (Hub id or folder)"
@@ -129,12 +142,16 @@ def benchmark(
 
 
 def run(args: argparse.Namespace) -> int:
+    if (error := unknown_rows(BUDGETS[args.budget], tuple(args.rows))) is not None:
+        print(f"lerobot-oci benchmark: error: {error}", file=sys.stderr)
+        return 2
     benchmark(
         BUDGETS[args.budget],
         args.out,
         report_only=args.report_only,
         workers=args.workers,
         shard=args.shard,
+        rows=tuple(args.rows),
         device=args.device,
         models=dict(args.mllm_model),
         cells=args.cells,

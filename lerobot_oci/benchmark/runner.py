@@ -280,9 +280,12 @@ def run_benchmark(
     models: dict[str, str] | None = None,
     cells: Path | None = None,
     checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
+    rows: tuple[str, ...] = (),
 ) -> list[str]:
-    """Run (or resume) every cell of this shard; the keys of the cells that failed (already logged)."""
+    """Run (or resume) every cell of this shard, or only those of `rows` (e.g. `oci_lean[tiny]`) when given;
+    the keys of the cells that failed (already logged)."""
     out = Path(out)
+    chosen = selected_cells(budget, shard, rows)
     layout = Layout(out, cells)
     record_datasets(budget, layout, workers=max(2, workers))
     for kitchen_layout in budget.layouts:
@@ -290,16 +293,14 @@ def run_benchmark(
             check_held_out(layout.data(kitchen_layout, view), EVAL_SEED, budget.eval_episodes)
     backends = prepare_backends(budget, layout, models or {})
     write_result(out / BACKENDS_FILE, {name: asdict(info) for name, info in backends.items()})
-    index, count = shard
-    cells = plan(budget)[index::count]
-    todo = [c for c in cells if (not layout.result(c).exists() or _stale(layout, c)) and not _unavailable(c, backends)]
-    skipped = [c for c in cells if _unavailable(c, backends)]
+    todo = [c for c in chosen if (not layout.result(c).exists() or _stale(layout, c)) and not _unavailable(c, backends)]
+    skipped = [c for c in chosen if _unavailable(c, backends)]
     for cell in skipped:
         logging.warning("skipping %s: backend %s unavailable", cell.key, cell.backend)
     logging.info(
         "%d cells in this shard: %d done, %d to run, %d skipped",
-        len(cells),
-        len(cells) - len(todo) - len(skipped),
+        len(chosen),
+        len(chosen) - len(todo) - len(skipped),
         len(todo),
         len(skipped),
     )
@@ -330,6 +331,23 @@ def run_benchmark(
                 failed.append(cell.key)
             bar.update()
     return failed
+
+
+def selected_cells(budget: Budget, shard: tuple[int, int] = (0, 1), rows: tuple[str, ...] = ()) -> list[Cell]:
+    """The cells a run takes on: every `n`-th of the budget's from `i` (`shard`), of `rows` alone when given."""
+    if (error := unknown_rows(budget, rows)) is not None:
+        raise ValueError(error)
+    index, count = shard
+    return [c for c in plan(budget) if not rows or c.row in rows][index::count]
+
+
+def unknown_rows(budget: Budget, rows: tuple[str, ...]) -> str | None:
+    """What is wrong with `rows` for this budget, in one line, or None when each is one of its rows."""
+    known = list(dict.fromkeys(c.row for c in plan(budget)))
+    unknown = [row for row in rows if row not in known]
+    if not unknown:
+        return None
+    return f"--rows {', '.join(unknown)}: not a row of the {budget.name} budget; its rows: {', '.join(known)}"
 
 
 def _unavailable(cell: Cell, backends: dict[str, BackendInfo]) -> bool:
