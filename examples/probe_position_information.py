@@ -24,6 +24,7 @@ from sklearn.ensemble import ExtraTreesRegressor
 from sklearn.model_selection import GroupKFold
 
 from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
 
@@ -39,10 +40,6 @@ def load_frames(root: Path) -> tuple[pd.DataFrame, dict[int, dict]]:
         raise SystemExit(f"{recording}: missing; only datasets made by lerobot-oci record-kitchen store the offsets")
     episodes = {e["episode_index"]: e for e in json.loads(recording.read_text())["episodes"]}
     return frames, episodes
-
-
-APPROACH_STEPS = 10
-"""The first steps of an episode, where the arm moves from its start towards the handle it has to reach."""
 
 
 def held_out_predictions(features: np.ndarray, action: np.ndarray, episodes: np.ndarray) -> np.ndarray:

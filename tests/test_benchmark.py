@@ -7,6 +7,7 @@ import json
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
@@ -15,7 +16,7 @@ from lerobot_oci.benchmark.command import check_budget
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, markdown, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
-from lerobot_oci.benchmark.sensitivity import box_offset, shift_boxes
+from lerobot_oci.benchmark.sensitivity import box_offset, frame_pool, shift_boxes
 
 TINY_POLICY = (
     "--policy.image_encoder=resnet18",
@@ -262,6 +263,12 @@ def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():
         "[0.475, 0.376, 0.764, 0.966]."
     )
     assert shift_boxes("open the microwave", (0.03, 0.03)) == "open the microwave"
+
+
+def test_the_approach_is_each_episodes_first_ten_frames():
+    frame_index = np.concatenate([np.arange(30), np.arange(12)])  # two episodes, 30 and 12 frames long
+    assert frame_pool(frame_index, approach=True).tolist() == [*range(10), *range(30, 40)]
+    assert frame_pool(frame_index, approach=False).tolist() == list(range(42))
 
 
 @pytest.mark.slow

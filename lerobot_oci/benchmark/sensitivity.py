@@ -4,7 +4,9 @@ On frames of its own training data, the policy acts once on the augmented instru
 and once with every box in them moved by `shift` in x and y (0.03 is 4 px of a 128 px frame, more than the
 moved layout shifts an object). The figure is the mean change of the action over the spread of the actions
 across those frames, both in the policy's normalised units: near 0 means the policy ignores where the text
-says things are; as large as 1 means a box moves the action as much as a different frame does.
+says things are; as large as 1 means a box moves the action as much as a different frame does. With
+`approach=True` the frames are drawn from the first `APPROACH_STEPS` of the episodes only, where the arm
+still aims at the handle and the position matters most (`examples/probe_position_information.py`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 
 from lerobot_oci.constants import OBS_GROUNDED_BOXES
 from lerobot_oci.instruction import BOX_PATTERN, format_box, parse_box
+
+APPROACH_STEPS = 10
+"""The first steps of an episode, where the arm moves from its start towards the handle it has to reach."""
 
 
 def box_offset(text: str, shift: float) -> tuple[float, float]:
@@ -42,9 +47,17 @@ def _moved(box, dx: float, dy: float):
     return (box[0] + dx, box[1] + dy, box[2] + dx, box[3] + dy)
 
 
-def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0) -> dict | None:
-    """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on (None for a
-    policy whose instructions carry no boxes)."""
+def frame_pool(frame_index: np.ndarray, approach: bool) -> np.ndarray:
+    """The dataset rows the frames are drawn from: all, or the approach's (an episode's first steps)."""
+    rows = np.arange(len(frame_index))
+    return rows[frame_index < APPROACH_STEPS] if approach else rows
+
+
+def box_sensitivity(
+    checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0, approach: bool = False
+) -> dict | None:
+    """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on, or of its
+    approach frames only (None for a policy whose instructions carry no boxes)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import LeRobotDataset
@@ -60,7 +73,8 @@ def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, see
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     tokenizer = next(step for step in preprocessor.steps if isinstance(step, TokenizerProcessorStep))
 
-    picked = np.random.default_rng(seed).choice(len(dataset), size=min(frames, len(dataset)), replace=False)
+    pool = frame_pool(np.asarray(dataset.hf_dataset["frame_index"]), approach)
+    picked = np.random.default_rng(seed).choice(pool, size=min(frames, len(pool)), replace=False)
     batch = preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
     offsets = [box_offset(text, shift) for text in batch["task"]]
     shifted_text = [shift_boxes(text, offset) for text, offset in zip(batch["task"], offsets, strict=True)]
@@ -86,5 +100,6 @@ def box_sensitivity(checkpoint: Path, frames: int = 64, shift: float = 0.03, see
         "box_sensitivity": float(change / spread),
         "shift": shift,
         "frames": len(picked),
+        "approach": approach,
         "texts_changed": sum(a != b for a, b in zip(batch["task"], shifted_text, strict=True)),
     }

@@ -1,0 +1,51 @@
+"""Box sensitivity of trained OCI checkpoints over all frames and over the approach alone.
+
+The benchmark records each OCI cell's box sensitivity over 64 frames of its training data
+(`lerobot_oci/benchmark/sensitivity.py`). Most of those frames come after the grasp, where the state says what
+to do and the position adds nothing to the loss (`probe_position_information.py`), so this also measures it on
+the approach (each episode's first 10 frames), where a policy that reads the boxes should react most, at the
+shifts given (0.03 is 4 px of a 128 px frame).
+
+    .venv/bin/python examples/probe_box_sensitivity.py \\
+        outputs/benchmark_standard/runs/oci-tiny-moved-left-25demos-seed0/train/checkpoints/last/pretrained_model \\
+        [more checkpoints] [--shifts 0.03 0.1] [--json examples/results/box_sensitivity.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import lerobot_policy_oci  # noqa: F401  (registers the oci policy type with LeRobot)
+from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.sensitivity import box_sensitivity
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoints", type=Path, nargs="+", help="pretrained_model folders of OCI cells")
+    parser.add_argument("--shifts", type=float, nargs="+", default=[0.03])
+    parser.add_argument("--frames", type=int, default=64)
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = parser.parse_args()
+    missing = [str(c) for c in args.checkpoints if not (c / "config.json").is_file()]
+    if missing:
+        raise SystemExit(f"no config.json in {', '.join(missing)}: give .../checkpoints/last/pretrained_model folders")
+    rows = []
+    print("| checkpoint | shift | all frames | approach |")
+    print("|---|---|---|---|")
+    for checkpoint in args.checkpoints:
+        for shift in args.shifts:
+            every = box_sensitivity(checkpoint, args.frames, shift)
+            if every is None:
+                raise SystemExit(f"{checkpoint}: its instructions carry no boxes; give an OCI checkpoint")
+            approach = box_sensitivity(checkpoint, args.frames, shift, approach=True)
+            rows.append({"checkpoint": str(checkpoint), "shift": shift, "all": every, "approach": approach})
+            print(f"| {checkpoint} | {shift} | {every['box_sensitivity']:.3f} | {approach['box_sensitivity']:.3f} |")
+    if args.json:
+        args.json.write_text(json.dumps({**provenance(), "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
