@@ -73,7 +73,9 @@ def box_sensitivity(
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     tokenizer = next(step for step in preprocessor.steps if isinstance(step, TokenizerProcessorStep))
 
-    pool = frame_pool(np.asarray(dataset.hf_dataset["frame_index"]), approach)
+    # One column on its own: through the dataset's transform every row's images would be decoded (97 s, not 0.3).
+    frame_index = np.asarray(dataset.hf_dataset.select_columns(["frame_index"])["frame_index"])
+    pool = frame_pool(frame_index, approach)
     picked = np.random.default_rng(seed).choice(pool, size=min(frames, len(pool)), replace=False)
     batch = preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
     offsets = [box_offset(text, shift) for text in batch["task"]]
