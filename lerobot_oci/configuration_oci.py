@@ -73,7 +73,7 @@ class OCIConfig(PreTrainedConfig):
         dim_model: width D' of every token of the multimodal sequence M.
         attention_rates: one down-sampling rate r_i per head of the multi-scale cross-attention.
         msc_to_head_width: each rate group's MSC merges its runs to its own heads' width instead of
-            dim_model: a leaner network, about half the training step (`feature_reuse.py`).
+            dim_model: a leaner network, about half the training step, less accurate so far (`feature_reuse.py`).
         temporal_ensemble_coeff: ACT's temporal ensembling of overlapping chunks (needs n_action_steps=1;
             ACT uses 0.01); None executes chunks as they come.
         n_readout_tokens: learned queries that read M for the action head (an MLP needs a fixed-size input).
