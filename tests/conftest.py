@@ -15,6 +15,7 @@ from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers,
 from transformers import BertConfig, BertModel, PreTrainedTokenizerFast, T5Config, T5EncoderModel
 
 from lerobot_oci import AugmentedInstruction
+from lerobot_oci.mllm import MLLMConfig
 
 CAMERAS = ("observation.images.left", "observation.images.right")
 STATE_DIM = 9
@@ -81,6 +82,9 @@ TINY_MLLM_WIDTH = json.loads((Path(str(files("lerobot_oci.mllm.tiny"))) / "check
     "d_model"
 ]
 """The shipped tiny MLLM's embedding width, from its checkpoint's own config file."""
+
+TINY_MLLM = {"augment_instruction": True, "mllm": MLLMConfig(backend="tiny")}
+"""The method's settings on the embedded tiny MLLM (feature reuse follows: the backend has an embedding)."""
 
 
 def tiny_config_kwargs(text_encoder: Path, image_size: int = 32) -> dict:

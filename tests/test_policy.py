@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import draccus
 import pytest
 import torch
-from conftest import CAMERAS, TINY_MLLM_WIDTH, features, raw_batch, tiny_config_kwargs
+from conftest import CAMERAS, TINY_MLLM, TINY_MLLM_WIDTH, features, raw_batch, tiny_config_kwargs
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import OptimizerConfig
 from lerobot.policies.act.configuration_act import ACTConfig
@@ -26,10 +26,6 @@ STATS = {
     "observation.state": {"mean": torch.full((9,), 0.5), "std": torch.full((9,), 2.0)},
     "action": {"mean": torch.full((9,), -0.3), "std": torch.full((9,), 3.0)},
 }
-
-
-TINY_MLLM = {"augment_instruction": True, "mllm": MLLMConfig(backend="tiny")}
-"""The method's settings on the embedded tiny MLLM (feature reuse follows: the backend has an embedding)."""
 
 
 def _policy(tiny_t5, **overrides) -> tuple[OCIPolicy, object, object]:

@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import TINY_MLLM_WIDTH, raw_batch, tiny_config_kwargs
+from conftest import TINY_MLLM, TINY_MLLM_WIDTH, raw_batch, tiny_config_kwargs
 
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
 from lerobot_oci.augmentation import random_shift
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
-from lerobot_oci.mllm import MLLMConfig
-
-TINY_MLLM = {"augment_instruction": True, "mllm": MLLMConfig(backend="tiny")}
 
 STATS = {
     "observation.state": {"mean": torch.zeros(9), "std": torch.ones(9)},
