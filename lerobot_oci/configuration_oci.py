@@ -89,6 +89,13 @@ class OCIConfig(PreTrainedConfig):
             Fourier-encoded token per box (the robot's and up to `max_grounded_objects` objects'), beside the
             text (`box_tokens.py`).
         box_token_frequencies: octaves of the boxes' Fourier encoding.
+        loss: `mse` or `l1` over the normalised actions.
+        approach_loss_weight: beyond the paper: weigh the loss of every frame in an episode's first
+            `approach_seconds` by this (1 = the paper's uniform loss). There the arm aims at a handle it has not
+            reached, the one phase in which the object's position says more than the state (README, "Why the
+            positions barely reach the action"). Training frames need LeRobot's `timestamp`.
+        approach_seconds: where the approach ends, in seconds of episode time (0.8: Kitchen's first 10 frames
+            at 12 fps).
     """
 
     n_obs_steps: int = 1
@@ -137,6 +144,8 @@ class OCIConfig(PreTrainedConfig):
     box_token_frequencies: int = 8
 
     loss: str = "mse"
+    approach_loss_weight: float = 1.0
+    approach_seconds: float = 0.8
 
     optimizer_lr: float = 1e-4
     optimizer_weight_decay: float = 1e-4
@@ -159,6 +168,11 @@ class OCIConfig(PreTrainedConfig):
             )
         if self.loss not in ("mse", "l1"):
             raise ValueError(f"loss must be 'mse' or 'l1', got {self.loss!r}")
+        if self.approach_loss_weight <= 0 or self.approach_seconds <= 0:
+            raise ValueError(
+                f"approach_loss_weight ({self.approach_loss_weight}) and approach_seconds ({self.approach_seconds}) "
+                "must be positive (approach_loss_weight=1 is the paper's uniform loss)"
+            )
         if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
             raise ValueError(
                 "temporal_ensemble_coeff averages a new chunk at every step, so it needs n_action_steps=1 "

@@ -179,11 +179,24 @@ class OCIPolicy(PreTrainedPolicy):
             )
         loss_fn = F.mse_loss if self.config.loss == "mse" else F.l1_loss
         error = loss_fn(prediction, target, reduction="none")
-        keep = torch.ones(error.shape[:2], dtype=torch.bool, device=error.device)
+        weight = torch.ones(error.shape[:2], device=error.device)
         if ACTION_IS_PAD in batch:
-            keep = ~batch[ACTION_IS_PAD].reshape(keep.shape)
-        loss = (error.mean(-1) * keep).sum() / keep.sum().clamp(min=1)
+            weight = weight * ~batch[ACTION_IS_PAD].reshape(weight.shape)
+        if self.config.approach_loss_weight != 1.0:
+            weight = weight * self._approach_weights(batch, weight.shape[0]).to(weight.device)[:, None]
+        # A weighted mean: the loss keeps its scale whatever the weights, so the learning rate means the same.
+        loss = (error.mean(-1) * weight).sum() / weight.sum().clamp(min=1)
         return loss, {"loss": loss.item()}
+
+    def _approach_weights(self, batch: dict[str, Tensor], batch_size: int) -> Tensor:
+        """(B,) `approach_loss_weight` for the frames of an episode's approach, 1 for the rest."""
+        if "timestamp" not in batch:
+            raise ValueError(
+                "policy.approach_loss_weight needs each training frame's 'timestamp' (LeRobot datasets carry it); "
+                "this batch has none: set --policy.approach_loss_weight=1 for data without it"
+            )
+        in_approach = torch.as_tensor(batch["timestamp"]).reshape(batch_size) < self.config.approach_seconds
+        return torch.where(in_approach, self.config.approach_loss_weight, 1.0)
 
     def generate_model_card(
         self,

@@ -79,7 +79,7 @@ def test_the_standard_grid_has_plain_and_oci_everywhere_and_the_ablations_in_mov
     assert by_row.pop("plain") == every and by_row.pop("oci[tiny]") == every
     moved_25 = {("moved/25", seed) for seed in (0, 1, 2)}
     ablations = ("oci_no_abs[tiny]", "oci_no_rel[tiny]", "oci_no_fr[tiny]", "oci_no_fr[sim]")
-    beyond = ("oci_box_tokens[tiny]", "oci_lean[tiny]")
+    beyond = ("oci_box_tokens[tiny]", "oci_lean[tiny]", "oci_approach[tiny]")
     assert by_row == dict.fromkeys(ablations + beyond, moved_25)
     assert len(budget.tasks) * budget.eval_episodes * len(budget.seeds) >= 300, "episodes per row and column"
     comparison = [c for c in cells if c.row in ("plain", "oci[tiny]")]

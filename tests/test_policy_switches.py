@@ -1,5 +1,6 @@
 """The benchmark's policy switches: camera choice, no language (R3M-style), the trunk's feature cache,
-last-stage fine-tuning, DrQ random shift, ACT's temporal ensembling and the leaner MSC merges."""
+last-stage fine-tuning, DrQ random shift, ACT's temporal ensembling, the leaner MSC merges and the
+approach-weighted loss."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ from conftest import TINY_MLLM, TINY_MLLM_WIDTH, raw_batch, tiny_config_kwargs
 
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
 from lerobot_oci.augmentation import random_shift
+from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
+from lerobot_oci.envs.kitchen.constants import KITCHEN_FPS
 
 STATS = {
     "observation.state": {"mean": torch.zeros(9), "std": torch.ones(9)},
@@ -123,3 +126,26 @@ def test_msc_to_head_width_merges_each_rate_group_to_its_own_heads_width(tiny_t5
     loss, _ = policy.forward({**batch, OBS_MLLM_EMBEDDING: torch.randn(2, TINY_MLLM_WIDTH)})
     loss.backward()
     assert all(down.merge[0].weight.grad.abs().sum() > 0 for down in policy.readout.attention.downsample)
+
+
+def test_approach_loss_weight_weighs_the_frames_of_an_episodes_approach(tiny_t5):
+    """Two frames, one in the approach (timestamp 0 s) and one after it (2 s): the loss is their weighted mean,
+    each frame's own squared error weighed 3 : 1."""
+    policy, preprocessor = _policy(tiny_t5, approach_loss_weight=3.0)
+    batch = {**preprocessor(raw_batch()), "timestamp": torch.tensor([0.0, 2.0])}
+    policy.eval()  # no dropout: the errors below are the ones the loss sees
+    errors = ((policy.predict_action_chunk(batch)[:, 0] - batch["action"]) ** 2).mean(-1)
+    loss, _ = policy.forward(batch)
+    torch.testing.assert_close(loss, (3 * errors[0] + errors[1]) / 4)
+    timeless = {k: v for k, v in batch.items() if k != "timestamp"}
+    with pytest.raises(ValueError, match="needs each training frame's 'timestamp'"):
+        policy.forward(timeless)
+    uniform, _ = _policy(tiny_t5)
+    uniform.eval()
+    torch.testing.assert_close(uniform.forward(timeless)[0], errors.mean())
+
+
+def test_the_default_approach_is_the_benchmarks_first_steps_of_a_kitchen_episode():
+    """The loss weighs the frames that the box sensitivity calls the approach: frame i is at i / fps seconds."""
+    frames = [i for i in range(100) if i / KITCHEN_FPS < OCIConfig.approach_seconds]
+    assert frames == list(range(APPROACH_STEPS))

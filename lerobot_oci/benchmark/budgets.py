@@ -4,7 +4,7 @@
 variants (five cells with the two backends) and 1000 training steps, so its numbers are noisy and every output
 says so. `standard` is the smallest grid that can tell OCI from plain: the left view, both layouts, 10 and 25
 demonstrations, three seeds, 20 evaluation episodes per task, `plain` and `oci[tiny]` in every column and the
-ablations, the oracle and two rows beyond the paper in `moved/25`; each cell trains a fixed number of epochs
+ablations, the oracle and three rows beyond the paper in `moved/25`; each cell trains a fixed number of epochs
 (the steps rule) in fp32, every row with action chunks (`ACTION_CHUNKS`). `full` is the protocol (both views,
 every variant, 50 evaluation episodes per task): weeks of CPU, a day or two on a GPU. Every budget runs cell by
 cell (each finished cell is saved; a rerun skips it; `--workers` and `--shard` split the grid).
@@ -100,7 +100,16 @@ BUDGETS = {
         layouts=("fixed", "moved"),
         demos=(10, 25),
         seeds=(0, 1, 2),
-        variants=("plain", "oci", "oci_no_abs", "oci_no_rel", "oci_no_fr", "oci_box_tokens", "oci_lean"),
+        variants=(
+            "plain",
+            "oci",
+            "oci_no_abs",
+            "oci_no_rel",
+            "oci_no_fr",
+            "oci_box_tokens",
+            "oci_lean",
+            "oci_approach",
+        ),
         backends=("tiny", "sim"),
         only=tuple(
             (row, ("moved/25",))
@@ -111,6 +120,7 @@ BUDGETS = {
                 "oci_no_fr[sim]",
                 "oci_box_tokens[tiny]",
                 "oci_lean[tiny]",
+                "oci_approach[tiny]",
             )
         ),
         epochs=STANDARD_EPOCHS,
@@ -143,6 +153,7 @@ BUDGETS = {
             "oci_last_stage",
             "oci_box_tokens",
             "oci_lean",
+            "oci_approach",
         ),
         backends=("tiny", "sim"),
         steps=20000,

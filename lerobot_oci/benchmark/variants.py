@@ -102,6 +102,14 @@ VARIANTS: dict[str, Variant] = {
             **_OCI,
         ),
         Variant(
+            "oci_approach",
+            "OCI + approach-weighted loss",
+            "beyond",
+            ("--policy.approach_loss_weight=3",),
+            notes="the loss of each episode's first 10 frames (of ~37) weighs 3 times: where the position counts",
+            **_OCI,
+        ),
+        Variant(
             "oci_last_stage",
             "OCI + fine-tuned last trunk stage",
             "beyond",
