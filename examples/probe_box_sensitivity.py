@@ -19,7 +19,7 @@ from pathlib import Path
 
 import lerobot_policy_oci  # noqa: F401  (registers the oci policy type with LeRobot)
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.sensitivity import box_sensitivity
+from lerobot_oci.benchmark.sensitivity import load_trained_policy, measure_box_sensitivity
 
 
 def main() -> None:
@@ -36,11 +36,12 @@ def main() -> None:
     print("| checkpoint | shift | all frames | approach |")
     print("|---|---|---|---|")
     for checkpoint in args.checkpoints:
+        trained = load_trained_policy(checkpoint)  # once per checkpoint, for every shift and frame pool
+        if trained is None:
+            raise SystemExit(f"{checkpoint}: its instructions carry no boxes; give an OCI checkpoint")
         for shift in args.shifts:
-            every = box_sensitivity(checkpoint, args.frames, shift)
-            if every is None:
-                raise SystemExit(f"{checkpoint}: its instructions carry no boxes; give an OCI checkpoint")
-            approach = box_sensitivity(checkpoint, args.frames, shift, approach=True)
+            every = measure_box_sensitivity(trained, args.frames, shift)
+            approach = measure_box_sensitivity(trained, args.frames, shift, approach=True)
             rows.append({"checkpoint": str(checkpoint), "shift": shift, "all": every, "approach": approach})
             print(f"| {checkpoint} | {shift} | {every['box_sensitivity']:.3f} | {approach['box_sensitivity']:.3f} |")
     if args.json:

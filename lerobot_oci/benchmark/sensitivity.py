@@ -11,7 +11,9 @@ still aims at the handle and the position matters most (`examples/probe_position
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -22,6 +24,11 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 
 from lerobot_oci.constants import OBS_GROUNDED_BOXES
 from lerobot_oci.instruction import BOX_PATTERN, format_box, parse_box
+
+if TYPE_CHECKING:
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.pretrained import PreTrainedPolicy
+    from lerobot.processor import PolicyProcessorPipeline
 
 APPROACH_STEPS = 10
 """The first steps of an episode, where the arm moves from its start towards the handle it has to reach."""
@@ -53,11 +60,20 @@ def frame_pool(frame_index: np.ndarray, approach: bool) -> np.ndarray:
     return rows[frame_index < APPROACH_STEPS] if approach else rows
 
 
-def box_sensitivity(
-    checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0, approach: bool = False
-) -> dict | None:
-    """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on, or of its
-    approach frames only (None for a policy whose instructions carry no boxes)."""
+@dataclass(frozen=True)
+class TrainedPolicy:
+    """A checkpoint loaded once for any number of measurements: its policy and pipeline, the pipeline's
+    tokenizer (to tokenize shifted texts) and the dataset it was trained on."""
+
+    policy: PreTrainedPolicy
+    preprocessor: PolicyProcessorPipeline
+    tokenizer: TokenizerProcessorStep
+    dataset: LeRobotDataset
+    frame_index: np.ndarray
+
+
+def load_trained_policy(checkpoint: Path) -> TrainedPolicy | None:
+    """The checkpoint with its training data (None for a policy whose instructions carry no boxes)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import LeRobotDataset
@@ -72,12 +88,28 @@ def box_sensitivity(
     policy = make_policy(config, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     tokenizer = next(step for step in preprocessor.steps if isinstance(step, TokenizerProcessorStep))
-
     # One column on its own: through the dataset's transform every row's images would be decoded (97 s, not 0.3).
     frame_index = np.asarray(dataset.hf_dataset.select_columns(["frame_index"])["frame_index"])
-    pool = frame_pool(frame_index, approach)
+    return TrainedPolicy(policy, preprocessor, tokenizer, dataset, frame_index)
+
+
+def box_sensitivity(
+    checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0, approach: bool = False
+) -> dict | None:
+    """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on, or of its
+    approach frames only (None for a policy whose instructions carry no boxes)."""
+    trained = load_trained_policy(checkpoint)
+    return None if trained is None else measure_box_sensitivity(trained, frames, shift, seed, approach)
+
+
+def measure_box_sensitivity(
+    trained: TrainedPolicy, frames: int = 64, shift: float = 0.03, seed: int = 0, approach: bool = False
+) -> dict:
+    """`box_sensitivity` of a loaded checkpoint (load once, measure at several shifts and frame pools)."""
+    policy, tokenizer, dataset = trained.policy, trained.tokenizer, trained.dataset
+    pool = frame_pool(trained.frame_index, approach)
     picked = np.random.default_rng(seed).choice(pool, size=min(frames, len(pool)), replace=False)
-    batch = preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
+    batch = trained.preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
     offsets = [box_offset(text, shift) for text in batch["task"]]
     shifted_text = [shift_boxes(text, offset) for text, offset in zip(batch["task"], offsets, strict=True)]
     tokens = tokenizer(create_transition(observation={}, complementary_data={"task": shifted_text}))
