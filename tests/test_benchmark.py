@@ -14,7 +14,7 @@ from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
 from lerobot_oci.benchmark.command import check_budget
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
-from lerobot_oci.benchmark.report import aggregate, markdown, summarise
+from lerobot_oci.benchmark.report import aggregate, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
 from lerobot_oci.benchmark.sensitivity import box_offset, frame_pool, shift_boxes
 
@@ -188,6 +188,7 @@ def test_statistics_pool_episodes_and_report_the_spread_over_seeds():
     assert figures["mean"] == pytest.approx(60.0)
     assert figures["se"] == pytest.approx(100 * (0.6 * 0.4 / 10) ** 0.5)
     assert figures["seed_std"] == pytest.approx((2 * 20.0**2) ** 0.5)  # seeds at 80 % and 40 %
+    assert figures["seed_means"] == {0: pytest.approx(80.0), 1: pytest.approx(40.0)}, "the chart's dots"
     assert summarise([True, False], {0: [True, False]})["seed_std"] is None
 
 
@@ -208,6 +209,10 @@ def test_report_tables_follow_the_paper_layout():
     rows = aggregate(records)
     assert rows["oci[tiny]"]["columns"]["fixed/10"]["mean"] == pytest.approx(75.0)
     assert rows["plain"]["per_task"]["fixed/10"]["bottom_burner"]["mean"] == pytest.approx(50.0)
+    assert [row for row, _ in panel_bars(rows, ["plain", "oci[tiny]"], "per_view", "fixed/25/left")] == ["oci[tiny]"], (
+        "a row without a cell in a panel draws no bar there (not one at 0 %)"
+    )
+    assert [row for row, _ in panel_bars(rows, ["plain", "oci[tiny]"], "columns")] == ["plain", "oci[tiny]"]
     text = markdown(budget, rows, {"blip2-blip2-fixed-left-10demos-seed0": "no weights"})
     assert "| OCI (`tiny`) | 75.0 ± 21.7 | 75.0 ± 21.7 | 61.7 / 69.4 |" in text
     assert "| Plain instruction | 25.0 ± 21.7 | – | – |" in text

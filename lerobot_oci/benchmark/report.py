@@ -37,6 +37,7 @@ def summarise(successes: list[bool], per_seed: dict[int, list[bool]]) -> dict:
         "n_episodes": n,
         "seeds": sorted(per_seed),
         "seed_std": spread,
+        "seed_means": {seed: 100 * sum(s) / len(s) for seed, s in sorted(per_seed.items())},
     }
 
 
@@ -158,39 +159,65 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
+def panel_bars(rows: dict, ordered: list[str], section: str, key: str | None = None) -> list[tuple[str, dict]]:
+    """The rows a panel draws and their figures (`rows[row][section]`, or its `key` entry): only rows that have
+    a cell there, so a row the budget runs in another column only leaves no bar, rather than one at 0 % that
+    reads as a result."""
+    bars = [(row, rows[row][section] if key is None else rows[row][section].get(key)) for row in ordered]
+    return [(row, figures) for row, figures in bars if figures]
+
+
 def chart(budget: Budget, rows: dict, path: Path) -> None:
-    """Fig. 4's layout: per task, one bar per method, for every (layout, view, demos) panel."""
+    """First the mean over the tasks per column, each seed's mean a dot on its bar (the seed spread); then Fig.
+    4's layout: per task, one bar per method, for every (layout, view, demos) panel."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    panels = [(c, v) for c in _columns(budget) for v in budget.views]
+    columns = _columns(budget)
+    panels = [(c, v) for c in columns for v in budget.views]
     ordered = sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r))
-    fig, axes = plt.subplots(len(panels), 1, figsize=(11, 3.2 * len(panels)), squeeze=False)
-    width = 0.8 / max(1, len(ordered))
-    x = np.arange(len(budget.tasks))
-    for ax, (column, view) in zip(axes[:, 0], panels, strict=True):
-        for i, row in enumerate(ordered):
-            figures = rows[row]["per_view"].get(f"{column}/{view}", {})
-            means = [figures[t]["mean"] if t in figures else 0.0 for t in budget.tasks]
-            errors = [figures[t]["se"] if t in figures else 0.0 for t in budget.tasks]
+    colours = {row: f"C{i % 10}" for i, row in enumerate(ordered)}
+    fig, axes = plt.subplots(len(panels) + 1, 1, figsize=(11, 3.2 * (len(panels) + 1)), squeeze=False)
+
+    def draw(ax, groups: list[str], bars: list[tuple[str, dict]], dots: bool) -> None:
+        width = 0.8 / max(1, len(bars))
+        x = np.arange(len(groups))
+        for i, (row, figures) in enumerate(bars):
+            at = x + (i - (len(bars) - 1) / 2) * width
+            present = [g in figures for g in groups]
             ax.bar(
-                x + (i - (len(ordered) - 1) / 2) * width,
-                means,
+                at[present],
+                [figures[g]["mean"] for g in groups if g in figures],
                 width,
-                yerr=errors,
+                yerr=[figures[g]["se"] for g in groups if g in figures],
                 capsize=2,
+                color=colours[row],
                 label=_label(row).replace("`", ""),
             )
-        layout, demos = column.split("/")
-        ax.set_title(f"{layout} layout, {view} view, {demos} demos" + (" (noisy quick budget)" if budget.noisy else ""))
-        ax.set_xticks(x, [t.replace("_", " ") for t in budget.tasks])
+            if dots:
+                for position, group in zip(at, groups, strict=True):
+                    seed_means = list(figures.get(group, {}).get("seed_means", {}).values())
+                    ax.plot([position] * len(seed_means), seed_means, "k.", markersize=4)
         ax.set_ylabel("success %")
         ax.set_ylim(0, 105)
-    # Below the panels, not inside one, so the legend never hides a bar.
-    handles, labels = axes[0, 0].get_legend_handles_labels()
+        ax.set_xlim(-0.5, len(groups) - 0.5)  # the same groups in every panel, even one without a cell yet
+
+    summary = axes[0, 0]
+    draw(summary, columns, panel_bars(rows, ordered, "columns"), dots=True)
+    summary.set_xticks(np.arange(len(columns)), [c.replace("/", ", ") + " demos" for c in columns])
+    summary.set_title(
+        "mean over the tasks (dots: each training seed)" + (" (noisy quick budget)" if budget.noisy else "")
+    )
+    for ax, (column, view) in zip(axes[1:, 0], panels, strict=True):
+        draw(ax, list(budget.tasks), panel_bars(rows, ordered, "per_view", f"{column}/{view}"), dots=False)
+        layout, demos = column.split("/")
+        ax.set_title(f"{layout} layout, {view} view, {demos} demos" + (" (noisy quick budget)" if budget.noisy else ""))
+        ax.set_xticks(np.arange(len(budget.tasks)), [t.replace("_", " ") for t in budget.tasks])
+    # Below the panels, not inside one, so the legend never hides a bar; every row has a bar in the summary.
+    handles, labels = summary.get_legend_handles_labels()
     ncol = max(1, min(len(labels), 3))
     fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, (0.15 + 0.2 * math.ceil(len(labels) / ncol)) / fig.get_figheight(), 1, 1))
