@@ -14,7 +14,7 @@ from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
 from lerobot_oci.benchmark.command import check_budget
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
-from lerobot_oci.benchmark.report import aggregate, markdown, panel_bars, summarise
+from lerobot_oci.benchmark.report import aggregate, bar_positions, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
 from lerobot_oci.benchmark.sensitivity import box_offset, frame_pool, shift_boxes
 
@@ -217,6 +217,17 @@ def test_report_tables_follow_the_paper_layout():
     assert "| OCI (`tiny`) | 75.0 ± 21.7 | 75.0 ± 21.7 | 61.7 / 69.4 |" in text
     assert "| Plain instruction | 25.0 ± 21.7 | – | – |" in text
     assert "noisy" in text and "no weights" in text
+
+
+def test_a_group_a_row_skips_centres_the_rows_it_has():
+    # Group "fixed" lacks the ablation: its two bars sit either side of the group's centre (x = 1), not at the
+    # offsets they take among moved's three; every bar is moved's width, 0.8 / 3.
+    bars = [("plain", {"moved": {}, "fixed": {}}), ("oci", {"moved": {}, "fixed": {}}), ("ablation", {"moved": {}})]
+    positions, width = bar_positions(["moved", "fixed"], bars)
+    assert width == pytest.approx(0.8 / 3)
+    assert [at for _, at in positions["plain"]] == pytest.approx([-width, 1 - width / 2])
+    assert [at for _, at in positions["oci"]] == pytest.approx([0.0, 1 + width / 2])
+    assert positions["ablation"] == [("moved", pytest.approx(width))]
 
 
 def test_eval_info_without_tasks_and_logs_are_read_strictly():

@@ -167,6 +167,18 @@ def panel_bars(rows: dict, ordered: list[str], section: str, key: str | None = N
     return [(row, figures) for row, figures in bars if figures]
 
 
+def bar_positions(groups: list[str], bars: list[tuple[str, dict]]) -> tuple[dict[str, list[tuple[str, float]]], float]:
+    """Where each row's bars stand: in every group the rows that have a figure there, side by side and centred
+    on the group (so a group a row skips shows no gap), all bars one width, that of the fullest group's."""
+    members = {g: [row for row, figures in bars if g in figures] for g in groups}
+    width = 0.8 / max([1, *map(len, members.values())])
+    positions: dict[str, list[tuple[str, float]]] = defaultdict(list)
+    for x, group in enumerate(groups):
+        for k, row in enumerate(members[group]):
+            positions[row].append((group, x + (k - (len(members[group]) - 1) / 2) * width))
+    return positions, width
+
+
 def chart(budget: Budget, rows: dict, path: Path) -> None:
     """First the mean over the tasks per column, each seed's mean a dot on its bar (the seed spread); then Fig.
     4's layout: per task, one bar per method, for every (layout, view, demos) panel."""
@@ -183,24 +195,22 @@ def chart(budget: Budget, rows: dict, path: Path) -> None:
     fig, axes = plt.subplots(len(panels) + 1, 1, figsize=(11, 3.2 * (len(panels) + 1)), squeeze=False)
 
     def draw(ax, groups: list[str], bars: list[tuple[str, dict]], dots: bool) -> None:
-        width = 0.8 / max(1, len(bars))
-        x = np.arange(len(groups))
-        for i, (row, figures) in enumerate(bars):
-            at = x + (i - (len(bars) - 1) / 2) * width
-            present = [g in figures for g in groups]
+        positions, width = bar_positions(groups, bars)
+        for row, figures in bars:
+            placed = positions[row]
             ax.bar(
-                at[present],
-                [figures[g]["mean"] for g in groups if g in figures],
+                [at for _, at in placed],
+                [figures[g]["mean"] for g, _ in placed],
                 width,
-                yerr=[figures[g]["se"] for g in groups if g in figures],
+                yerr=[figures[g]["se"] for g, _ in placed],
                 capsize=2,
                 color=colours[row],
                 label=_label(row).replace("`", ""),
             )
             if dots:
-                for position, group in zip(at, groups, strict=True):
-                    seed_means = list(figures.get(group, {}).get("seed_means", {}).values())
-                    ax.plot([position] * len(seed_means), seed_means, "k.", markersize=4)
+                for group, at in placed:
+                    seed_means = list(figures[group].get("seed_means", {}).values())
+                    ax.plot([at] * len(seed_means), seed_means, "k.", markersize=4)
         ax.set_ylabel("success %")
         ax.set_ylim(0, 105)
         ax.set_xlim(-0.5, len(groups) - 0.5)  # the same groups in every panel, even one without a cell yet
