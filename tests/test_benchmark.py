@@ -13,6 +13,7 @@ import pytest
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
 from lerobot_oci.benchmark.command import check_budget
+from lerobot_oci.benchmark.paired import paired, sign_test
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, bar_positions, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
@@ -216,6 +217,7 @@ def test_report_tables_follow_the_paper_layout():
     text = markdown(budget, rows, {"blip2-blip2-fixed-left-10demos-seed0": "no weights"})
     assert "| OCI (`tiny`) | 75.0 ± 21.7 | 75.0 ± 21.7 | 61.7 / 69.4 |" in text
     assert "| Plain instruction | 25.0 ± 21.7 | – | – |" in text
+    assert "| OCI (`tiny`) | 2 / 0 (p = 0.50) | – |" in text, "the light switch's two episodes, paired with plain's"
     assert "noisy" in text and "no weights" in text
 
 
@@ -228,6 +230,33 @@ def test_a_group_a_row_skips_centres_the_rows_it_has():
     assert [at for _, at in positions["plain"]] == pytest.approx([-width, 1 - width / 2])
     assert [at for _, at in positions["oci"]] == pytest.approx([0.0, 1 + width / 2])
     assert positions["ablation"] == [("moved", pytest.approx(width))]
+
+
+def test_the_sign_test_is_the_two_sided_binomial_tail_of_the_split():
+    assert sign_test(0, 5) == pytest.approx(2 / 2**5)  # the one split as extreme on each side
+    assert sign_test(1, 5) == pytest.approx(2 * (1 + 6) / 2**6)
+    assert sign_test(3, 3) == 1.0 and sign_test(0, 0) == 1.0
+
+
+def test_rows_are_paired_on_the_same_episodes_of_the_same_training_seed():
+    def record(variant, backend, seed, burner, microwave):
+        return cell_record(
+            Cell(variant, backend, "moved", "left", 25, seed), {"bottom_burner": burner, "microwave": microwave}
+        )
+
+    T, F = True, False
+    records = [
+        record("plain", None, 0, [T, F, F], [T, T, F]),
+        record("oci", "tiny", 0, [F, T, T], [T, T, F]),  # burner: wins episodes 1 and 2, loses episode 0
+        record("oci", "tiny", 1, [T, T, T], [T, T, T]),  # plain has no seed 1: nothing to pair it with
+        record("oci_no_abs", "tiny", 0, [F, F, F], [T, F, F]),
+    ]
+    pairs = paired(records)
+    assert pairs["oci[tiny]"]["moved/25"]["plain"] == {"wins": 2, "losses": 1, "pairs": 6, "p": 1.0}
+    assert pairs["oci_no_abs[tiny]"]["moved/25"]["plain"] | {"p": 0} == {"wins": 0, "losses": 2, "pairs": 6, "p": 0}
+    # OCI's own variants are paired with OCI too, and plain is not paired again with OCI.
+    assert pairs["oci_no_abs[tiny]"]["moved/25"]["oci[tiny]"] | {"p": 0} == {"wins": 0, "losses": 3, "pairs": 6, "p": 0}
+    assert "plain" not in pairs
 
 
 def test_eval_info_without_tasks_and_logs_are_read_strictly():

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from lerobot_oci.benchmark.budgets import Budget
 from lerobot_oci.benchmark.cells import EVAL_SEED, Cell
+from lerobot_oci.benchmark.paired import REFERENCES, paired
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.variants import VARIANTS
 
@@ -60,11 +61,15 @@ def aggregate(records: list[dict]) -> dict:
             seeds[row][column][cell["seed"]] += result["successes"]
             per_task[row][column][task] += result["successes"]
             per_view[row][f"{column}/{cell['view']}"][task] += result["successes"]
+    pairs = paired(records)
     rows = {}
     for row, columns in pooled.items():
         rows[row] = {
             "columns": {
-                c: summarise(s, seeds[row][c]) | _mean_sensitivity(sensitivity[row][c]) for c, s in columns.items()
+                c: summarise(s, seeds[row][c])
+                | _mean_sensitivity(sensitivity[row][c])
+                | ({"paired": pairs[row][c]} if pairs[row][c] else {})
+                for c, s in columns.items()
             },
             "per_task": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
             "per_view": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
@@ -101,6 +106,29 @@ def _success(figures: dict | None) -> str:
     return f"{figures['mean']:.1f} ± {figures['se']:.1f}{spread}"
 
 
+def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) -> list[str]:
+    """Each row against `reference` on the same episodes (`paired.py`): only it / only the reference succeeded,
+    and the sign test's p; no table when no row shares a column with the reference."""
+    compared = [r for r in rows if any(reference in f.get("paired", {}) for f in rows[r]["columns"].values())]
+    if not compared:
+        return []
+    lines = [
+        f"### Paired against {_label(reference)}\n",
+        "Episodes only this row succeeded on / only the reference did, over the evaluation episodes both ran (the "
+        "same seeds), and a two-sided sign test's p.\n",
+        f"| method | {heading} |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
+    for row in sorted(compared, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
+        shown = []
+        for column in columns:
+            pair = rows[row]["columns"].get(column, {}).get("paired", {}).get(reference)
+            p = "p < 0.01" if pair and pair["p"] < 0.01 else f"p = {pair['p']:.2f}" if pair else ""
+            shown.append("–" if pair is None else f"{pair['wins']} / {pair['losses']} ({p})")
+        lines.append(f"| {_label(row)} | {' | '.join(shown)} |")
+    return [*lines, ""]
+
+
 def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
     columns = _columns(budget)
     heading = " | ".join(f"{c.split('/')[0]}, {c.split('/')[1]} demos" for c in columns)
@@ -134,6 +162,8 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
             paper = PAPER.get(_variant(row))
             lines.append(f"| {_label(row)} | {' | '.join(shown)} | {f'{paper[0]} / {paper[1]}' if paper else '–'} |")
         lines.append("")
+    for reference in REFERENCES:
+        lines += _paired_table(rows, columns, heading, reference)
     lines += [
         "### Per task\n",
         "Box sensitivity: how far the action moves when every box in the instruction moves by 0.03 (4 px), over "
