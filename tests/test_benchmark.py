@@ -217,6 +217,8 @@ def test_report_tables_follow_the_paper_layout():
     text = markdown(budget, rows, {"blip2-blip2-fixed-left-10demos-seed0": "no weights"})
     assert "| OCI (`tiny`) | 75.0 ± 21.7 | 75.0 ± 21.7 | 61.7 / 69.4 |" in text
     assert "| Plain instruction | 25.0 ± 21.7 | – | – |" in text
+    two_seeds = markdown(replace(budget, seeds=(0, 1)), rows, {})
+    assert "| Plain instruction | 25.0 ± 21.7 (seeds so far: 0) | – | – |" in two_seeds, "a cell short of seeds says so"
     assert "| OCI (`tiny`) | 2 / 0 (p = 0.50) | – |" in text, "the light switch's two episodes, paired with plain's"
     assert "noisy" in text and "no weights" in text
 

@@ -99,10 +99,14 @@ def _training(budget: Budget) -> str:
     return f"{budget.steps} training steps" if budget.steps else f"{budget.epochs:g} training epochs"
 
 
-def _success(figures: dict | None) -> str:
+def _success(figures: dict | None, seeds: tuple[int, ...]) -> str:
+    """Mean ± standard error, with the seeds' spread once every seed of the budget has run, else which have."""
     if figures is None:
         return "–"
-    spread = f" (sd {figures['seed_std']:.1f})" if figures["seed_std"] is not None else ""
+    if len(figures["seeds"]) < len(seeds):
+        spread = f" (seeds so far: {', '.join(map(str, figures['seeds']))})"
+    else:
+        spread = f" (sd {figures['seed_std']:.1f})" if figures["seed_std"] is not None else ""
     return f"{figures['mean']:.1f} ± {figures['se']:.1f}{spread}"
 
 
@@ -158,7 +162,7 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
         ]
         for row in sorted(table_rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
             cells = [rows[row]["columns"].get(c) for c in columns]
-            shown = [_success(c) for c in cells]
+            shown = [_success(c, tuple(budget.seeds)) for c in cells]
             paper = PAPER.get(_variant(row))
             lines.append(f"| {_label(row)} | {' | '.join(shown)} | {f'{paper[0]} / {paper[1]}' if paper else '–'} |")
         lines.append("")
