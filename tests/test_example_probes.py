@@ -1,6 +1,7 @@
 """The example probes measure what they say: `probe_position_information.py` finds position information in the
-actions when it is there, and only then; `probe_rollout_failures.py` sorts failures by how far the joint got;
-`probe_long_tasks.py` records the demonstrations with the remedy it is given."""
+actions when it is there, and only then, and scores the demonstrator's box sensitivity; `probe_rollout_failures.py`
+sorts failures by how far the joint got; `probe_long_tasks.py` records the demonstrations with the remedy it is
+given."""
 
 from __future__ import annotations
 
@@ -52,6 +53,35 @@ def test_the_probe_credits_the_offset_only_when_the_actions_depend_on_it(tmp_pat
     assert moved["approach_r2_state_and_offset"] - moved["approach_r2_state"] > 0.3
     assert abs(blind["r2_state_and_offset"] - blind["r2_state"]) < 0.05
     assert moved["episodes"] == blind["episodes"] == 20
+    step_0 = moved["approach_linear_by_step"][0]
+    assert step_0["steps"] == [0, 0] and step_0["r2_state_and_offset"] - step_0["r2_state"] > 0.3
+
+
+def test_the_demonstrators_box_sensitivity_follows_its_response_to_the_offset_and_the_camera(tmp_path):
+    # Every approach action is 0.5 state_0 + 20 offset_x (m) on all 9 joints; the box centre moves 0.5 per m of
+    # offset on both axes. A box shift of 0.01 in x and y is then an offset of (2, 2) cm, which moves each
+    # action by 20 x 0.02 = 0.4, or 0.2 in units of the action's std of 2: |(0.2,) * 9| = 0.6 per frame.
+    probe = _example("probe_position_information")
+    rng = np.random.default_rng(0)
+    rows, records = [], []
+    for episode in range(20):
+        offset = rng.uniform(-0.05, 0.05, size=2)
+        centre = 0.5 + 0.5 * offset
+        for step in range(10):
+            state = rng.normal(size=9).astype(np.float32)
+            action = np.full(9, 0.5 * state[0] + 20 * offset[0], dtype=np.float32)
+            rows.append({"observation.state": state, "action": action, "frame_index": step, "episode_index": episode})
+        box = [*(centre - 0.05), *(centre + 0.05)]
+        records.append({"episode_index": episode, "task": "microwave", "kitchen_offset": [*offset, 0.0]})
+        records[-1]["first_boxes"] = {"left": {"microwave": box}}
+    frames = pd.DataFrame(rows)
+    episodes = {r["episode_index"]: r for r in records}
+    figures = probe.demonstrator_box_sensitivity(frames, episodes, np.full(9, 2.0), shift=0.01)
+    normalised = np.stack(frames["action"].to_numpy()) / 2.0
+    spread = np.sqrt((np.linalg.norm(normalised - normalised.mean(0), axis=1) ** 2).mean())
+    assert figures["tasks"]["microwave"]["offset_cm"] == pytest.approx([2.0, 2.0])
+    assert figures["approach"] == pytest.approx(0.6 / spread, rel=1e-2)
+    assert figures["step_0"] == pytest.approx(0.6 / spread, rel=1e-2)
 
 
 def test_failures_are_sorted_into_never_moved_and_stopped_short():
