@@ -1,10 +1,11 @@
-"""Box sensitivity of trained OCI checkpoints over all frames and over the approach alone.
+"""Box sensitivity of trained OCI checkpoints over all frames, over the approach and over the first frame.
 
 The benchmark records each OCI cell's box sensitivity over 64 frames of its training data
 (`lerobot_oci/benchmark/sensitivity.py`). Most of those frames come after the grasp, where the state says what
 to do and the position adds nothing to the loss (`probe_position_information.py`), so this also measures it on
-the approach (each episode's first 10 frames), where a policy that reads the boxes should react most, at the
-shifts given (0.03 is 4 px of a 128 px frame).
+the approach (each episode's first 10 frames) and on the first frame alone, where a policy that reads the boxes
+should react most, at the shifts given (0.03 is 4 px of a 128 px frame). With 25 episodes per task a dataset
+has 125 first frames, so that pool's 64 are about half of them.
 
     .venv/bin/python examples/probe_box_sensitivity.py \\
         outputs/benchmark_standard/runs/oci-tiny-moved-left-25demos-seed0/train/checkpoints/last/pretrained_model \\
@@ -19,7 +20,9 @@ from pathlib import Path
 
 import lerobot_policy_oci  # noqa: F401  (registers the oci policy type with LeRobot)
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.sensitivity import load_trained_policy, measure_box_sensitivity
+from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, load_trained_policy, measure_box_sensitivity
+
+FRAME_POOLS = {"all": None, "approach": APPROACH_STEPS, "first_step": 1}  # name -> each episode's first steps
 
 
 def main() -> None:
@@ -33,17 +36,20 @@ def main() -> None:
     if missing:
         raise SystemExit(f"no config.json in {', '.join(missing)}: give .../checkpoints/last/pretrained_model folders")
     rows = []
-    print("| checkpoint | shift | all frames | approach |")
-    print("|---|---|---|---|")
+    print("| checkpoint | shift | all frames | approach | first step |")
+    print("|---|---|---|---|---|")
     for checkpoint in args.checkpoints:
         trained = load_trained_policy(checkpoint)  # once per checkpoint, for every shift and frame pool
         if trained is None:
             raise SystemExit(f"{checkpoint}: its instructions carry no boxes; give an OCI checkpoint")
         for shift in args.shifts:
-            every = measure_box_sensitivity(trained, args.frames, shift)
-            approach = measure_box_sensitivity(trained, args.frames, shift, approach=True)
-            rows.append({"checkpoint": str(checkpoint), "shift": shift, "all": every, "approach": approach})
-            print(f"| {checkpoint} | {shift} | {every['box_sensitivity']:.3f} | {approach['box_sensitivity']:.3f} |")
+            figures = {
+                name: measure_box_sensitivity(trained, args.frames, shift, first_steps=steps)
+                for name, steps in FRAME_POOLS.items()
+            }
+            rows.append({"checkpoint": str(checkpoint), "shift": shift, **figures})
+            shown = " | ".join(f"{f['box_sensitivity']:.3f}" for f in figures.values())
+            print(f"| {checkpoint} | {shift} | {shown} |")
     if args.json:
         args.json.write_text(json.dumps({**provenance(), "rows": rows}, indent=1))
 

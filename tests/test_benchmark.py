@@ -17,7 +17,7 @@ from lerobot_oci.benchmark.paired import paired, sign_test
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, bar_positions, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
-from lerobot_oci.benchmark.sensitivity import box_offset, frame_pool, shift_boxes
+from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, box_offset, frame_pool, shift_boxes
 
 TINY_POLICY = (
     "--policy.image_encoder=resnet18",
@@ -314,8 +314,9 @@ def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():
 
 def test_the_approach_is_each_episodes_first_ten_frames():
     frame_index = np.concatenate([np.arange(30), np.arange(12)])  # two episodes, 30 and 12 frames long
-    assert frame_pool(frame_index, approach=True).tolist() == [*range(10), *range(30, 40)]
-    assert frame_pool(frame_index, approach=False).tolist() == list(range(42))
+    assert frame_pool(frame_index, first_steps=APPROACH_STEPS).tolist() == [*range(10), *range(30, 40)]
+    assert frame_pool(frame_index, first_steps=1).tolist() == [0, 30], "each episode's first frame"
+    assert frame_pool(frame_index).tolist() == list(range(42))
 
 
 @pytest.mark.slow

@@ -5,8 +5,9 @@ and once with every box in them moved by `shift` in x and y (0.03 is 4 px of a 1
 moved layout shifts an object). The figure is the mean change of the action over the spread of the actions
 across those frames, both in the policy's normalised units: near 0 means the policy ignores where the text
 says things are; as large as 1 means a box moves the action as much as a different frame does. With
-`approach=True` the frames are drawn from the first `APPROACH_STEPS` of the episodes only, where the arm
-still aims at the handle and the position matters most (`examples/probe_position_information.py`).
+`first_steps` the frames are drawn from the episodes' first steps only (`APPROACH_STEPS`: the approach, where
+the arm still aims at the handle; 1: the first action, where the position matters most,
+`examples/probe_position_information.py`).
 """
 
 from __future__ import annotations
@@ -54,10 +55,10 @@ def _moved(box, dx: float, dy: float):
     return (box[0] + dx, box[1] + dy, box[2] + dx, box[3] + dy)
 
 
-def frame_pool(frame_index: np.ndarray, approach: bool) -> np.ndarray:
-    """The dataset rows the frames are drawn from: all, or the approach's (an episode's first steps)."""
+def frame_pool(frame_index: np.ndarray, first_steps: int | None = None) -> np.ndarray:
+    """The dataset rows the frames are drawn from: all, or those of each episode's `first_steps` steps."""
     rows = np.arange(len(frame_index))
-    return rows[frame_index < APPROACH_STEPS] if approach else rows
+    return rows if first_steps is None else rows[frame_index < first_steps]
 
 
 @dataclass(frozen=True)
@@ -94,20 +95,20 @@ def load_trained_policy(checkpoint: Path) -> TrainedPolicy | None:
 
 
 def box_sensitivity(
-    checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0, approach: bool = False
+    checkpoint: Path, frames: int = 64, shift: float = 0.03, seed: int = 0, first_steps: int | None = None
 ) -> dict | None:
     """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on, or of its
-    approach frames only (None for a policy whose instructions carry no boxes)."""
+    episodes' first steps only (None for a policy whose instructions carry no boxes)."""
     trained = load_trained_policy(checkpoint)
-    return None if trained is None else measure_box_sensitivity(trained, frames, shift, seed, approach)
+    return None if trained is None else measure_box_sensitivity(trained, frames, shift, seed, first_steps)
 
 
 def measure_box_sensitivity(
-    trained: TrainedPolicy, frames: int = 64, shift: float = 0.03, seed: int = 0, approach: bool = False
+    trained: TrainedPolicy, frames: int = 64, shift: float = 0.03, seed: int = 0, first_steps: int | None = None
 ) -> dict:
     """`box_sensitivity` of a loaded checkpoint (load once, measure at several shifts and frame pools)."""
     policy, tokenizer, dataset = trained.policy, trained.tokenizer, trained.dataset
-    pool = frame_pool(trained.frame_index, approach)
+    pool = frame_pool(trained.frame_index, first_steps)
     picked = np.random.default_rng(seed).choice(pool, size=min(frames, len(pool)), replace=False)
     batch = trained.preprocessor(torch.utils.data.default_collate([dataset[int(i)] for i in picked]))
     offsets = [box_offset(text, shift) for text in batch["task"]]
@@ -134,6 +135,6 @@ def measure_box_sensitivity(
         "box_sensitivity": float(change / spread),
         "shift": shift,
         "frames": len(picked),
-        "approach": approach,
+        "first_steps": first_steps,
         "texts_changed": sum(a != b for a, b in zip(batch["task"], shifted_text, strict=True)),
     }
