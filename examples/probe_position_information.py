@@ -125,8 +125,8 @@ def box_centre_map(episodes: list[dict], object_name: str, view: str) -> np.ndar
 def demonstrator_box_sensitivity(
     frames: pd.DataFrame, episodes: dict[int, dict], action_std: np.ndarray, shift: float, view: str = "left"
 ) -> dict:
-    """The demonstrator's box sensitivity on the approach frames (all tasks pooled, as the policy's is), and
-    per task the offset a box shift of `shift` stands for; see the module's docstring."""
+    """The demonstrator's box sensitivity on the approach frames and on the first frames (all tasks pooled, as
+    the policy's is), and per task the offset a box shift of `shift` stands for; see the module's docstring."""
     approach = frames[frames["frame_index"] < APPROACH_STEPS]
     actions, changes, first, tasks = [], [], [], {}
     for task in sorted({e["task"] for e in episodes.values()}):
@@ -148,13 +148,17 @@ def demonstrator_box_sensitivity(
         first.append(step == 0)
         tasks[task] = {"offset_cm": (100 * needed_offset).round(1).tolist(), "mean_change": float(change.mean())}
     action, change, first = np.concatenate(actions), np.concatenate(changes), np.concatenate(first)
-    spread = np.sqrt((np.linalg.norm(action - action.mean(0), axis=1) ** 2).mean())
     return {
         "shift": shift,
-        "approach": float(change.mean() / spread),
-        "step_0": float(change[first].mean() / spread),
+        "approach": float(change.mean() / _spread(action)),
+        "step_0": float(change[first].mean() / _spread(action[first])),  # over its own frames' spread, as a policy's
         "tasks": tasks,
     }
+
+
+def _spread(action: np.ndarray) -> float:
+    """The root mean square distance of the actions from their mean, the denominator of a box sensitivity."""
+    return float(np.sqrt((np.linalg.norm(action - action.mean(0), axis=1) ** 2).mean()))
 
 
 def main() -> None:

@@ -78,10 +78,11 @@ def test_the_demonstrators_box_sensitivity_follows_its_response_to_the_offset_an
     episodes = {r["episode_index"]: r for r in records}
     figures = probe.demonstrator_box_sensitivity(frames, episodes, np.full(9, 2.0), shift=0.01)
     normalised = np.stack(frames["action"].to_numpy()) / 2.0
-    spread = np.sqrt((np.linalg.norm(normalised - normalised.mean(0), axis=1) ** 2).mean())
+    first = normalised[frames["frame_index"].to_numpy() == 0]
     assert figures["tasks"]["microwave"]["offset_cm"] == pytest.approx([2.0, 2.0])
-    assert figures["approach"] == pytest.approx(0.6 / spread, rel=1e-2)
-    assert figures["step_0"] == pytest.approx(0.6 / spread, rel=1e-2)
+    # Each over the spread of its own frames' actions, as the policy's figure is.
+    assert figures["approach"] == pytest.approx(0.6 / np.sqrt(9 * normalised.var(0).mean()), rel=1e-2)
+    assert figures["step_0"] == pytest.approx(0.6 / np.sqrt(9 * first.var(0).mean()), rel=1e-2)
 
 
 def test_failures_are_sorted_into_never_moved_and_stopped_short():
