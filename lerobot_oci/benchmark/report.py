@@ -110,6 +110,10 @@ def _success(figures: dict | None, seeds: tuple[int, ...]) -> str:
     return f"{figures['mean']:.1f} ± {figures['se']:.1f}{spread}"
 
 
+def _p_value(p: float) -> str:
+    return "p < 0.01" if p < 0.01 else f"p = {p:.2f}"
+
+
 def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) -> list[str]:
     """Each row against `reference` on the same episodes (`paired.py`): only it / only the reference succeeded,
     and the sign test's p; no table when no row shares a column with the reference."""
@@ -124,11 +128,10 @@ def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) 
         "|---" * (len(columns) + 1) + "|",
     ]
     for row in sorted(compared, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
-        shown = []
-        for column in columns:
-            pair = rows[row]["columns"].get(column, {}).get("paired", {}).get(reference)
-            p = "p < 0.01" if pair and pair["p"] < 0.01 else f"p = {pair['p']:.2f}" if pair else ""
-            shown.append("–" if pair is None else f"{pair['wins']} / {pair['losses']} ({p})")
+        pairs = [rows[row]["columns"].get(column, {}).get("paired", {}).get(reference) for column in columns]
+        shown = [
+            "–" if pair is None else f"{pair['wins']} / {pair['losses']} ({_p_value(pair['p'])})" for pair in pairs
+        ]
         lines.append(f"| {_label(row)} | {' | '.join(shown)} |")
     return [*lines, ""]
 
