@@ -78,7 +78,8 @@ def r2(action: np.ndarray, predicted: np.ndarray) -> float:
     return float(1 - ((action - predicted) ** 2).sum() / ((action - action.mean(0)) ** 2).sum())
 
 
-def probe_task(frames: pd.DataFrame, episodes: dict[int, dict], task: str) -> dict:
+def task_arrays(frames: pd.DataFrame, episodes: dict[int, dict], task: str) -> tuple[np.ndarray, ...]:
+    """One task's frames as arrays: state, action, episode, step and the episode's kitchen offset (x, y)."""
     rows = frames[frames["episode_index"].map(lambda e: episodes[e]["task"] == task)]
     state = np.stack(rows["observation.state"].to_numpy())
     action = np.stack(rows["action"].to_numpy())
@@ -86,6 +87,11 @@ def probe_task(frames: pd.DataFrame, episodes: dict[int, dict], task: str) -> di
     step = rows["frame_index"].to_numpy()
     # The kitchen moves in the table's plane only; its height offset is always 0.
     offset = np.stack([episodes[e]["kitchen_offset"][:2] for e in episode])
+    return state, action, episode, step, offset
+
+
+def probe_task(frames: pd.DataFrame, episodes: dict[int, dict], task: str) -> dict:
+    state, action, episode, step, offset = task_arrays(frames, episodes, task)
     own = np.column_stack([state, step])
     from_state = held_out_predictions(own, action, episode)
     with_offset = held_out_predictions(np.column_stack([own, offset]), action, episode)
@@ -127,16 +133,14 @@ def demonstrator_box_sensitivity(
 ) -> dict:
     """The demonstrator's box sensitivity on the approach frames and on the first frames (all tasks pooled, as
     the policy's is), and per task the offset a box shift of `shift` stands for; see the module's docstring."""
-    approach = frames[frames["frame_index"] < APPROACH_STEPS]
     actions, changes, first, tasks = [], [], [], {}
     for task in sorted({e["task"] for e in episodes.values()}):
         recorded = [e for e in episodes.values() if e["task"] == task]
         needed_offset = np.linalg.solve(box_centre_map(recorded, TASKS[task].object_name, view), [shift, shift])
-        rows = approach[approach["episode_index"].map(lambda e, task=task: episodes[e]["task"] == task)]
-        state = np.stack(rows["observation.state"].to_numpy())
-        action = np.stack(rows["action"].to_numpy()) / action_std  # the policy's MEAN_STD units
-        step = rows["frame_index"].to_numpy()
-        offset = np.stack([episodes[e]["kitchen_offset"][:2] for e in rows["episode_index"]])
+        state, action, _, step, offset = task_arrays(frames, episodes, task)
+        approach = step < APPROACH_STEPS
+        state, step, offset = state[approach], step[approach], offset[approach]
+        action = action[approach] / action_std  # the policy's MEAN_STD units
         one_hot = np.eye(APPROACH_STEPS)[step]
         # The offset's effect may differ from step to step: one (step, offset) product per step and axis.
         per_step_offset = (one_hot[:, :, None] * offset[:, None, :]).reshape(len(offset), -1)
