@@ -35,7 +35,7 @@ from sklearn.linear_model import RidgeCV
 from sklearn.model_selection import GroupKFold
 
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS
+from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, action_spread
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
 
@@ -154,15 +154,11 @@ def demonstrator_box_sensitivity(
     action, change, first = np.concatenate(actions), np.concatenate(changes), np.concatenate(first)
     return {
         "shift": shift,
-        "approach": float(change.mean() / _spread(action)),
-        "step_0": float(change[first].mean() / _spread(action[first])),  # over its own frames' spread, as a policy's
+        "approach": float(change.mean() / action_spread(action)),
+        # Over its own frames' spread, as a policy's figure is.
+        "step_0": float(change[first].mean() / action_spread(action[first])),
         "tasks": tasks,
     }
-
-
-def _spread(action: np.ndarray) -> float:
-    """The root mean square distance of the actions from their mean, the denominator of a box sensitivity."""
-    return float(np.sqrt((np.linalg.norm(action - action.mean(0), axis=1) ** 2).mean()))
 
 
 def main() -> None:

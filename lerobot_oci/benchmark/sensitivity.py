@@ -55,6 +55,12 @@ def _moved(box, dx: float, dy: float):
     return (box[0] + dx, box[1] + dy, box[2] + dx, box[3] + dy)
 
 
+def action_spread(actions):
+    """The root mean square distance of the actions (frames x dimensions, a tensor or an array) from their mean:
+    a box sensitivity's denominator, for a policy here and for the demonstrator in the position probe."""
+    return ((actions - actions.mean(0)) ** 2).sum(-1).mean() ** 0.5
+
+
 def frame_pool(frame_index: np.ndarray, first_steps: int | None = None) -> np.ndarray:
     """The dataset rows the frames are drawn from: all, or those of each episode's `first_steps` steps."""
     rows = np.arange(len(frame_index))
@@ -129,7 +135,7 @@ def measure_box_sensitivity(
     actions = policy.predict_action_chunk(batch)[:, 0]
     policy.reset()
     moved_actions = policy.predict_action_chunk(shifted)[:, 0]
-    spread = (actions - actions.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
+    spread = action_spread(actions)
     change = (moved_actions - actions).norm(dim=-1).mean()
     return {
         "box_sensitivity": float(change / spread),
