@@ -20,6 +20,11 @@ benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule
     # any remedy on all five tasks: the standard grid's plain fixed/25 cell with that one change
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/chunks5 \\
         --tasks slide_cabinet,hinge_cabinet,light_switch,bottom_burner,microwave --train-flag=...
+    # OCI in the far layout (objects spread twice as far as in the standard grid's moved one), the standard recipe
+    .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/oci_far5 --variant oci --layout far \\
+        --tasks slide_cabinet,hinge_cabinet,light_switch,bottom_burner,microwave \\
+        --train-flag=--policy.chunk_size=10 --train-flag=--policy.n_action_steps=1 \\
+        --train-flag=--policy.temporal_ensemble_coeff=0.01
 
 `--train-flag`s replace the standard budget's own (its action chunks), so a probe without one trains the
 paper's single-step head: the control the remedies were measured against.

@@ -1,7 +1,7 @@
 """The example probes measure what they say: `probe_position_information.py` finds position information in the
 actions when it is there, and only then, and scores the demonstrator's box sensitivity; `probe_rollout_failures.py`
 sorts failures by how far the joint got; `probe_long_tasks.py` records the demonstrations with the remedy it is
-given."""
+given, in the layout it is given."""
 
 from __future__ import annotations
 
@@ -129,3 +129,24 @@ def test_the_long_task_probe_records_its_tasks_with_the_action_noise_it_is_given
     record_datasets(probe.probe_budget(args), Layout(tmp_path), workers=2)
     assert [(s["tasks"], s["action_noise"], s["episodes_per_task"]) for s in recorded] == [("microwave", 0.05, 25)]
     assert [c.key for c in plan(probe.probe_budget(args))] == ["plain-none-fixed-left-25demos-seed0"]
+
+
+def test_the_long_task_probe_records_and_evaluates_the_far_layout_at_its_own_noise(tmp_path, monkeypatch):
+    from lerobot_oci.benchmark.cells import eval_command
+    from lerobot_oci.benchmark.runner import Layout, plan, record_datasets
+    from lerobot_oci.data import record_kitchen
+
+    probe = _example("probe_long_tasks")
+    budget = probe.probe_budget(probe.parse_args(["--out", str(tmp_path), "--layout", "far", "--variant", "oci"]))
+    recorded = []
+
+    def record(root, **settings):
+        root.mkdir(parents=True)
+        recorded.append((root.name, settings["layout_noise"]))
+
+    monkeypatch.setattr(record_kitchen, "record_kitchen", record)
+    record_datasets(budget, Layout(tmp_path), workers=2)
+    # The issue's "moved" layout is layout_noise 0.05; "far" doubles it, in the recording and in evaluation alike.
+    assert recorded == [("kitchen-far-left", 0.10)]
+    [cell] = plan(budget)
+    assert "--env.layout_noise=0.1" in eval_command(cell, budget, tmp_path / "ckpt", tmp_path / "eval", "cpu")

@@ -17,7 +17,10 @@ from dataclasses import dataclass
 
 from lerobot_oci.benchmark.variants import ACTION_CHUNKS
 
-LAYOUT_NOISE = {"fixed": 0.0, "moved": 0.05}
+LAYOUT_NOISE = {"fixed": 0.0, "moved": 0.05, "far": 0.10}
+"""Each layout's `--env.layout_noise`: `far` (objects spread about twice as far as in `moved`) is in no budget's
+grid; probes ask for it (`examples/probe_long_tasks.py --layout far`) to see whether wider spread boxes teach a
+policy to aim by them."""
 
 
 @dataclass(frozen=True)
