@@ -10,6 +10,10 @@ evaluation seeds (`EVAL_SEED` onwards; from 100000 before 2026-12-17).
     RUN=outputs/benchmark_standard/runs/plain-none-moved-left-25demos-seed0
     .venv/bin/python examples/probe_rollout_failures.py --checkpoint $RUN/train/checkpoints/last/pretrained_model \\
         --tasks bottom_burner,microwave --layout-noise 0.05 --episodes 20
+
+`--episode-length N` lets every episode run for N steps instead of its task's horizon (`tasks.py`): the summary
+then also counts the successes that came only after that horizon, which tells a policy that is slow from one
+that is lost.
 """
 
 from __future__ import annotations
@@ -85,9 +89,13 @@ def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, thr
     return {"success": success, "steps": steps, "trace": trace, "gap_to_handle": gap_to_handle(env)}
 
 
-def probe_task(checkpoint: Path, task: str, episodes: int, layout_noise: float, view: str) -> list[dict]:
+def probe_task(
+    checkpoint: Path, task: str, episodes: int, layout_noise: float, view: str, episode_length: int | None = None
+) -> list[dict]:
     threshold = TASKS[task].success_threshold
-    env_config = KitchenEnvConfig(task=task, camera_views=view, image_size=128, layout_noise=layout_noise)
+    env_config = KitchenEnvConfig(
+        task=task, camera_views=view, image_size=128, layout_noise=layout_noise, episode_length=episode_length
+    )
     pipeline = EvalPipeline.load(checkpoint, env_config)
     # The expert needs no pictures: a small render keeps it cheap and does not change the physics.
     expert_env = FrankaKitchenEnv(task=task, camera_views=view, image_size=32, layout_noise=layout_noise)
@@ -113,13 +121,15 @@ def probe_task(checkpoint: Path, task: str, episodes: int, layout_noise: float, 
     return rows
 
 
-def summary(rows: list[dict]) -> dict:
+def summary(rows: list[dict], horizon: int) -> dict:
+    """The episodes' outcomes; `horizon` is the task's own step limit, which a longer `--episode-length` passes."""
     failed = [row for row in rows if not row["success"]]
     unmoved = [row for row in failed if row["first_move"] is None]
     stalled = [row for row in failed if row["first_move"] is not None]
     return {
         "episodes": len(rows),
         "successes": len(rows) - len(failed),
+        "successes_after_the_horizon": sum(row["success"] and row["steps"] > horizon for row in rows),
         "never_moved": len(unmoved),
         "moved_and_stopped_short": len(stalled),
         "stopped_short_holding_the_handle": sum(
@@ -139,25 +149,30 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--layout-noise", type=float, default=0.0)
     parser.add_argument("--view", default="left")
+    parser.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: the task's)")
     parser.add_argument("--json", type=Path, default=None, help="also write every episode here")
     args = parser.parse_args()
     tasks = {
-        task: probe_task(args.checkpoint, task, args.episodes, args.layout_noise, args.view)
+        task: probe_task(args.checkpoint, task, args.episodes, args.layout_noise, args.view, args.episode_length)
         for task in args.tasks.split(",")
     }
-    header = "| task | successes | failed, joint never moved | failed, moved and stopped short (how far) | holding |"
-    print(header)
+    summaries = {task: summary(rows, TASKS[task].max_episode_steps) for task, rows in tasks.items()}
+    print(
+        "| task | successes (after the task's horizon) | failed, joint never moved "
+        "| failed, moved and stopped short (how far) | holding |"
+    )
     print("|---|---|---|---|---|")
-    for task, rows in tasks.items():
-        row = summary(rows)
+    for task, row in summaries.items():
         print(
-            f"| {task} | {row['successes']}/{row['episodes']} | {row['never_moved']} "
+            f"| {task} | {row['successes']}/{row['episodes']} ({row['successes_after_the_horizon']}) "
+            f"| {row['never_moved']} "
             f"| {row['moved_and_stopped_short']} ({', '.join(f'{p:.2f}' for p in row['stopped_short_progress'])}) "
             f"| {row['stopped_short_holding_the_handle']} |"
         )
     if args.json:
-        report = {task: {"summary": summary(rows), "episodes": rows} for task, rows in tasks.items()}
-        record = {**provenance(), "checkpoint": str(args.checkpoint), "tasks": report}
+        report = {task: {"summary": summaries[task], "episodes": rows} for task, rows in tasks.items()}
+        record = {**provenance(), "checkpoint": str(args.checkpoint), "episode_length": args.episode_length}
+        record["tasks"] = report
         args.json.write_text(json.dumps(record, indent=1))
 
 

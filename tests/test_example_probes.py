@@ -95,21 +95,24 @@ def test_failures_are_sorted_into_never_moved_and_stopped_short():
     # The expert's gripper ends 5 cm from the handle's site; one failure let go (60 cm away), one holds it.
     ends = [0.05, 0.3, 0.6, 0.06]
     rows = [
-        {"success": True, "max_progress": 1.0, "first_move": 12, "expert_first_move": 13},
-        {"success": False, "max_progress": 0.01, "first_move": None, "expert_first_move": 14},
-        {"success": False, "max_progress": 0.9, "first_move": 15, "expert_first_move": 13},
-        {"success": False, "max_progress": 0.6, "first_move": 13, "expert_first_move": 13},
+        {"success": True, "max_progress": 1.0, "first_move": 12, "expert_first_move": 13, "steps": 40},
+        {"success": False, "max_progress": 0.01, "first_move": None, "expert_first_move": 14, "steps": 80},
+        {"success": False, "max_progress": 0.9, "first_move": 15, "expert_first_move": 13, "steps": 80},
+        {"success": False, "max_progress": 0.6, "first_move": 13, "expert_first_move": 13, "steps": 80},
+        {"success": True, "max_progress": 1.0, "first_move": 20, "expert_first_move": 13, "steps": 62},
     ]
-    for row, end in zip(rows, ends, strict=True):
+    for row, end in zip(rows, [*ends, 0.05], strict=True):
         row.update(gap_to_handle_at_end=end, expert_gap_to_handle_at_end=0.05)
-    assert probe.summary(rows) == {
-        "episodes": 4,
-        "successes": 1,
+    # Run for 80 steps where the task's own horizon is 50: the success at step 62 came only after it.
+    assert probe.summary(rows, horizon=50) == {
+        "episodes": 5,
+        "successes": 2,
+        "successes_after_the_horizon": 1,
         "never_moved": 1,
         "moved_and_stopped_short": 2,
         "stopped_short_holding_the_handle": 1,
         "stopped_short_progress": [0.6, 0.9],
-        "first_move_delay_vs_expert": [-1, 0, 2],
+        "first_move_delay_vs_expert": [-1, 0, 2, 7],
     }
 
 
