@@ -2,7 +2,8 @@
 and when it first moved, beside the scripted expert from the same seed.
 
 A failure whose joint never moved missed the approach or the grasp; one that moved and stopped short either
-let go of the handle (the gripper ends far from it) or stalled holding it; all take the whole horizon. The
+let go of the handle (the gripper ends far from it; fingers closed on nothing: it slipped out of them) or stalled
+holding it; all take the whole horizon. The
 expert shows when the grasp is due (it reads the simulator's state, so it is the reference, not a rival). The
 rollouts go through `lerobot-eval`'s own chain (`lerobot_oci/benchmark/rollout.py`), from the benchmark's
 evaluation seeds (`EVAL_SEED` onwards; from 100000 before 2026-12-17).
@@ -32,7 +33,7 @@ from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.rollout import EvalPipeline
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-from lerobot_oci.envs.kitchen.expert import ScriptedExpert, rollout
+from lerobot_oci.envs.kitchen.expert import ARM_ONLY, ScriptedExpert, rollout
 from lerobot_oci.envs.kitchen.kinematics import END_EFFECTOR_SITE
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
@@ -48,6 +49,17 @@ def progress(position: float, start: float, threshold: float) -> float:
 HOLDING = 0.03
 """A gripper that ends within this many metres of the expert's distance to the handle's site (the expert holds
 the handle at the end; the site is a few centimetres from where the fingers close) still holds the handle."""
+
+
+EMPTY_GRIP = 0.005
+"""A finger joint (metres from closed) below this holds nothing: in the recorded demonstrations every handle and knob
+keeps it at 8 mm or more while the expert closes on it (the hinged cabinet's bar; the burner's knob 3 cm), so a
+failure whose fingers end closed had the handle slip out of them."""
+
+
+def finger_opening(env: FrankaKitchenEnv) -> float:
+    """The first finger joint's position (metres; 0.04 is open, 0 closed)."""
+    return float(env.data.qpos[ARM_ONLY])
 
 
 def gap_to_handle(env: FrankaKitchenEnv) -> float:
@@ -75,9 +87,9 @@ def policy_episode(pipeline: EvalPipeline, env_config: KitchenEnvConfig, seed: i
         if terminated[0] or truncated[0]:
             success = bool(terminated[0])
             break
-    gap = gap_to_handle(kitchen)
+    gap, fingers = gap_to_handle(kitchen), finger_opening(kitchen)
     env.close()
-    return {"success": success, "steps": len(trace), "trace": trace, "gap_to_handle": gap}
+    return {"success": success, "steps": len(trace), "trace": trace, "gap_to_handle": gap, "fingers": fingers}
 
 
 def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, threshold: float) -> dict:
@@ -112,6 +124,7 @@ def probe_task(
                 "max_progress": max(policy["trace"]),
                 "gap_to_handle_at_end": round(policy["gap_to_handle"], 4),
                 "expert_gap_to_handle_at_end": round(reference["gap_to_handle"], 4),
+                "finger_opening_at_end": round(policy["fingers"], 4),
                 "first_move": first_move(policy["trace"]),
                 "expert_first_move": first_move(reference["trace"]),
                 "expert_steps": reference["steps"],
@@ -135,6 +148,7 @@ def summary(rows: list[dict], horizon: int) -> dict:
         "stopped_short_holding_the_handle": sum(
             row["gap_to_handle_at_end"] - row["expert_gap_to_handle_at_end"] < HOLDING for row in stalled
         ),
+        "stopped_short_fingers_closed_on_nothing": sum(row["finger_opening_at_end"] < EMPTY_GRIP for row in stalled),
         "stopped_short_progress": sorted(round(row["max_progress"], 2) for row in stalled),
         "first_move_delay_vs_expert": sorted(
             row["first_move"] - row["expert_first_move"] for row in rows if row["first_move"] is not None
@@ -159,7 +173,7 @@ def main() -> None:
     summaries = {task: summary(rows, TASKS[task].max_episode_steps) for task, rows in tasks.items()}
     print(
         "| task | successes (after the task's horizon) | failed, joint never moved "
-        "| failed, moved and stopped short (how far) | holding |"
+        "| failed, moved and stopped short (how far) | holding | fingers closed on nothing |"
     )
     print("|---|---|---|---|---|")
     for task, row in summaries.items():
@@ -167,7 +181,7 @@ def main() -> None:
             f"| {task} | {row['successes']}/{row['episodes']} ({row['successes_after_the_horizon']}) "
             f"| {row['never_moved']} "
             f"| {row['moved_and_stopped_short']} ({', '.join(f'{p:.2f}' for p in row['stopped_short_progress'])}) "
-            f"| {row['stopped_short_holding_the_handle']} |"
+            f"| {row['stopped_short_holding_the_handle']} | {row['stopped_short_fingers_closed_on_nothing']} |"
         )
     if args.json:
         report = {task: {"summary": summaries[task], "episodes": rows} for task, rows in tasks.items()}
