@@ -175,7 +175,7 @@ def main() -> None:
         "| task | successes (after the task's horizon) | failed, joint never moved "
         "| failed, moved and stopped short (how far) | holding | fingers closed on nothing |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     for task, row in summaries.items():
         print(
             f"| {task} | {row['successes']}/{row['episodes']} ({row['successes_after_the_horizon']}) "
