@@ -12,9 +12,9 @@ evaluation seeds (`EVAL_SEED` onwards; from 100000 before 2026-12-17).
     .venv/bin/python examples/probe_rollout_failures.py --checkpoint $RUN/train/checkpoints/last/pretrained_model \\
         --tasks bottom_burner,microwave --layout-noise 0.05 --episodes 20
 
-`--episode-length N` lets every episode run for N steps instead of its task's horizon (`tasks.py`): the summary
-then also counts the successes that came only after that horizon, which tells a policy that is slow from one
-that is lost.
+`--json` keeps every episode with its per-step finger command and finger opening. `--episode-length N` lets
+every episode run for N steps instead of its task's horizon (`tasks.py`): the summary then also counts the
+successes that came only after that horizon, which tells a policy that is slow from one that is lost.
 """
 
 from __future__ import annotations
@@ -80,16 +80,20 @@ def policy_episode(pipeline: EvalPipeline, env_config: KitchenEnvConfig, seed: i
     pipeline.reset()
     observation, _ = env.reset(seed=[seed])
     start, trace, success = kitchen.joint_position(), [], False
+    grip = {"finger_command": [], "finger_opening": []}  # per step: the policy's command, then the opening it left
     for _ in range(kitchen.horizon):
-        observation, _, terminated, truncated, _ = env.step(pipeline.act(env, observation))
+        action = pipeline.act(env, observation)
+        observation, _, terminated, truncated, _ = env.step(action)
         # The vector env resets an ended episode only at the next step, so its last state is still there.
         trace.append(progress(kitchen.joint_position(), start, threshold))
+        grip["finger_command"].append(round(float(action[0, ARM_ONLY]), 3))
+        grip["finger_opening"].append(round(finger_opening(kitchen), 4))
         if terminated[0] or truncated[0]:
             success = bool(terminated[0])
             break
-    gap, fingers = gap_to_handle(kitchen), finger_opening(kitchen)
+    gap = gap_to_handle(kitchen)
     env.close()
-    return {"success": success, "steps": len(trace), "trace": trace, "gap_to_handle": gap, "fingers": fingers}
+    return {"success": success, "steps": len(trace), "trace": trace, "gap_to_handle": gap, **grip}
 
 
 def expert_episode(env: FrankaKitchenEnv, expert: ScriptedExpert, seed: int, threshold: float) -> dict:
@@ -124,7 +128,9 @@ def probe_task(
                 "max_progress": max(policy["trace"]),
                 "gap_to_handle_at_end": round(policy["gap_to_handle"], 4),
                 "expert_gap_to_handle_at_end": round(reference["gap_to_handle"], 4),
-                "finger_opening_at_end": round(policy["fingers"], 4),
+                "finger_opening_at_end": policy["finger_opening"][-1],
+                "finger_command": policy["finger_command"],
+                "finger_opening": policy["finger_opening"],
                 "first_move": first_move(policy["trace"]),
                 "expert_first_move": first_move(reference["trace"]),
                 "expert_steps": reference["steps"],
