@@ -3,10 +3,10 @@ and when it first moved, beside the scripted expert from the same seed.
 
 A failure whose joint never moved missed the approach or the grasp; one that moved and stopped short either
 let go of the handle (the gripper ends far from it; fingers closed on nothing: it slipped out of them) or stalled
-holding it; all take the whole horizon. The
-expert shows when the grasp is due (it reads the simulator's state, so it is the reference, not a rival). The
-rollouts go through `lerobot-eval`'s own chain (`lerobot_oci/benchmark/rollout.py`), from the benchmark's
-evaluation seeds (`EVAL_SEED` onwards; from 100000 before 2026-12-17).
+holding it; all take the whole horizon. The expert shows when the grasp is due (it reads the simulator's state,
+so it is the reference, not a rival). The rollouts go through `lerobot-eval`'s own chain
+(`lerobot_oci/benchmark/rollout.py`), from the benchmark's evaluation seeds (`EVAL_SEED` onwards; from 100000
+before 2026-12-17).
 
     RUN=outputs/benchmark_standard/runs/plain-none-moved-left-25demos-seed0
     .venv/bin/python examples/probe_rollout_failures.py --checkpoint $RUN/train/checkpoints/last/pretrained_model \\
