@@ -55,6 +55,9 @@ EMPTY_GRIP = 0.005
 """A finger joint (metres from closed) below this holds nothing: in the recorded demonstrations every handle and knob
 keeps it at 8 mm or more while the expert closes on it (the hinged cabinet's bar; the burner's knob 3 cm), so a
 failure whose fingers end closed had the handle slip out of them."""
+OPEN_GRIP = 0.039
+"""A finger joint above this is open (the expert opens to 0.04): fingers that end so at the handle never closed
+on it, so they do not count as holding it."""
 
 
 def finger_opening(env: FrankaKitchenEnv) -> float:
@@ -152,9 +155,12 @@ def summary(rows: list[dict], horizon: int) -> dict:
         "never_moved": len(unmoved),
         "moved_and_stopped_short": len(stalled),
         "stopped_short_holding_the_handle": sum(
-            row["gap_to_handle_at_end"] - row["expert_gap_to_handle_at_end"] < HOLDING for row in stalled
+            row["gap_to_handle_at_end"] - row["expert_gap_to_handle_at_end"] < HOLDING
+            and EMPTY_GRIP <= row["finger_opening_at_end"] < OPEN_GRIP
+            for row in stalled
         ),
         "stopped_short_fingers_closed_on_nothing": sum(row["finger_opening_at_end"] < EMPTY_GRIP for row in stalled),
+        "stopped_short_fingers_open": sum(row["finger_opening_at_end"] >= OPEN_GRIP for row in stalled),
         "stopped_short_progress": sorted(round(row["max_progress"], 2) for row in stalled),
         "first_move_delay_vs_expert": sorted(
             row["first_move"] - row["expert_first_move"] for row in rows if row["first_move"] is not None
@@ -179,15 +185,16 @@ def main() -> None:
     summaries = {task: summary(rows, TASKS[task].max_episode_steps) for task, rows in tasks.items()}
     print(
         "| task | successes (after the task's horizon) | failed, joint never moved "
-        "| failed, moved and stopped short (how far) | holding | fingers closed on nothing |"
+        "| failed, moved and stopped short (how far) | holding | fingers closed on nothing | fingers open |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for task, row in summaries.items():
         print(
             f"| {task} | {row['successes']}/{row['episodes']} ({row['successes_after_the_horizon']}) "
             f"| {row['never_moved']} "
             f"| {row['moved_and_stopped_short']} ({', '.join(f'{p:.2f}' for p in row['stopped_short_progress'])}) "
-            f"| {row['stopped_short_holding_the_handle']} | {row['stopped_short_fingers_closed_on_nothing']} |"
+            f"| {row['stopped_short_holding_the_handle']} | {row['stopped_short_fingers_closed_on_nothing']} "
+            f"| {row['stopped_short_fingers_open']} |"
         )
     if args.json:
         report = {task: {"summary": summaries[task], "episodes": rows} for task, rows in tasks.items()}

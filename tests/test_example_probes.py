@@ -100,22 +100,25 @@ def test_failures_are_sorted_into_never_moved_and_stopped_short():
         {"success": False, "max_progress": 0.9, "first_move": 15, "expert_first_move": 13, "steps": 80},
         {"success": False, "max_progress": 0.6, "first_move": 13, "expert_first_move": 13, "steps": 80},
         {"success": True, "max_progress": 1.0, "first_move": 20, "expert_first_move": 13, "steps": 62},
+        {"success": False, "max_progress": 0.3, "first_move": 14, "expert_first_move": 13, "steps": 80},
     ]
-    # The one that let go closed its fingers on nothing (1 mm apart); the one holding keeps them 3 cm apart.
-    fingers = [0.03, 0.04, 0.001, 0.03, 0.03]
-    for row, end, opening in zip(rows, [*ends, 0.05], fingers, strict=True):
+    # The one that let go closed its fingers on nothing (1 mm apart); the one holding keeps them 3 cm apart; the
+    # last ends at the handle with its fingers open (4 cm), so it holds nothing either.
+    fingers = [0.03, 0.04, 0.001, 0.03, 0.03, 0.04]
+    for row, end, opening in zip(rows, [*ends, 0.05, 0.05], fingers, strict=True):
         row.update(gap_to_handle_at_end=end, expert_gap_to_handle_at_end=0.05, finger_opening_at_end=opening)
     # Run for 80 steps where the task's own horizon is 50: the success at step 62 came only after it.
     assert probe.summary(rows, horizon=50) == {
-        "episodes": 5,
+        "episodes": 6,
         "successes": 2,
         "successes_after_the_horizon": 1,
         "never_moved": 1,
-        "moved_and_stopped_short": 2,
+        "moved_and_stopped_short": 3,
         "stopped_short_holding_the_handle": 1,
         "stopped_short_fingers_closed_on_nothing": 1,
-        "stopped_short_progress": [0.6, 0.9],
-        "first_move_delay_vs_expert": [-1, 0, 2, 7],
+        "stopped_short_fingers_open": 1,
+        "stopped_short_progress": [0.3, 0.6, 0.9],
+        "first_move_delay_vs_expert": [-1, 0, 1, 2, 7],
     }
 
 
