@@ -33,7 +33,7 @@ from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.rollout import EvalPipeline
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-from lerobot_oci.envs.kitchen.expert import ARM_ONLY, ScriptedExpert, rollout
+from lerobot_oci.envs.kitchen.expert import ARM_ONLY, FINGER_OPEN, ScriptedExpert, rollout
 from lerobot_oci.envs.kitchen.kinematics import END_EFFECTOR_SITE
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
@@ -55,9 +55,9 @@ EMPTY_GRIP = 0.005
 """A finger joint (metres from closed) below this holds nothing: in the recorded demonstrations every handle and knob
 keeps it at 8 mm or more while the expert closes on it (the hinged cabinet's bar; the burner's knob 3 cm), so a
 failure whose fingers end closed had the handle slip out of them."""
-OPEN_GRIP = 0.039
-"""A finger joint above this is open (the expert opens to 0.04): fingers that end so at the handle never closed
-on it, so they do not count as holding it."""
+OPEN_GRIP = FINGER_OPEN - 0.001
+"""A finger joint above this is open (within 1 mm of where the expert opens them): fingers that end so at the
+handle never closed on it, so they do not count as holding it."""
 
 
 def finger_opening(env: FrankaKitchenEnv) -> float:
@@ -198,9 +198,8 @@ def main() -> None:
         )
     if args.json:
         report = {task: {"summary": summaries[task], "episodes": rows} for task, rows in tasks.items()}
-        record = {**provenance(), "checkpoint": str(args.checkpoint), "episode_length": args.episode_length}
-        record["tasks"] = report
-        args.json.write_text(json.dumps(record, indent=1))
+        run = {"checkpoint": str(args.checkpoint), "episode_length": args.episode_length, "tasks": report}
+        args.json.write_text(json.dumps({**provenance(), **run}, indent=1))
 
 
 if __name__ == "__main__":
