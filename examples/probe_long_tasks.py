@@ -6,6 +6,9 @@ benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/clean
     # DART-style demonstrations: the arm executed the expert's action plus N(0, 0.05) while recording
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/dart005 --action-noise 0.05
+    # demonstrations that show a lost handle grasped again: every recorded episode pushed once while holding it
+    .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/slips5 --slip-rate 1 \\
+        --tasks slide_cabinet,hinge_cabinet,light_switch,bottom_burner,microwave --train-flag=...
     # 10-step action chunks with ACT's temporal ensembling
     .venv/bin/python examples/probe_long_tasks.py --out outputs/probe_long_tasks/chunks \\
         --train-flag=--policy.chunk_size=10 --train-flag=--policy.n_action_steps=1 \\
@@ -59,6 +62,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--demos", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0, help="the training seed")
     parser.add_argument("--action-noise", type=float, default=0.0, help="DART-style recording (0: clean)")
+    parser.add_argument("--slip-rate", type=float, default=0.0, help="share of recorded episodes pushed to slip")
     parser.add_argument("--train-flag", action="append", default=[], help="an extra lerobot-train flag")
     parser.add_argument("--epochs", type=float, default=BUDGETS["standard"].epochs)
     parser.add_argument("--eval-episodes", type=int, default=BUDGETS["standard"].eval_episodes)
@@ -80,6 +84,7 @@ def probe_budget(args: argparse.Namespace) -> Budget:
         epochs=args.epochs,
         eval_episodes=args.eval_episodes,
         action_noise=args.action_noise,
+        slip_rate=args.slip_rate,
         train_flags=tuple(args.train_flag),
     )
 

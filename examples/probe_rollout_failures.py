@@ -33,7 +33,14 @@ from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.rollout import EvalPipeline
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-from lerobot_oci.envs.kitchen.expert import ARM_ONLY, FINGER_OPEN, ScriptedExpert, rollout
+from lerobot_oci.envs.kitchen.expert import (
+    ARM_ONLY,
+    EMPTY_GRIP,
+    FINGER_OPEN,
+    ScriptedExpert,
+    finger_opening,
+    rollout,
+)
 from lerobot_oci.envs.kitchen.kinematics import END_EFFECTOR_SITE
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
@@ -51,18 +58,9 @@ HOLDING = 0.03
 the handle at the end; the site is a few centimetres from where the fingers close) still holds the handle."""
 
 
-EMPTY_GRIP = 0.005
-"""A finger joint (metres from closed) below this holds nothing: in the recorded demonstrations every handle and knob
-keeps it at 8 mm or more while the expert closes on it (the hinged cabinet's bar; the burner's knob 3 cm), so a
-failure whose fingers end closed had the handle slip out of them."""
 OPEN_GRIP = FINGER_OPEN - 0.001
 """A finger joint above this is open (within 1 mm of where the expert opens them): fingers that end so at the
 handle never closed on it, so they do not count as holding it."""
-
-
-def finger_opening(env: FrankaKitchenEnv) -> float:
-    """The first finger joint's position (metres; 0.04 is open, 0 closed)."""
-    return float(env.data.qpos[ARM_ONLY])
 
 
 def gap_to_handle(env: FrankaKitchenEnv) -> float:
@@ -90,7 +88,7 @@ def policy_episode(pipeline: EvalPipeline, env_config: KitchenEnvConfig, seed: i
         # The vector env resets an ended episode only at the next step, so its last state is still there.
         trace.append(progress(kitchen.joint_position(), start, threshold))
         grip["finger_command"].append(round(float(action[0, ARM_ONLY]), 3))
-        grip["finger_opening"].append(round(finger_opening(kitchen), 4))
+        grip["finger_opening"].append(round(finger_opening(kitchen.data), 4))
         if terminated[0] or truncated[0]:
             success = bool(terminated[0])
             break

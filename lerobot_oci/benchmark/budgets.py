@@ -55,6 +55,9 @@ class Budget:
     action_noise: float = 0.0
     """DART-style recording (`record-kitchen --action-noise`): the arm executes the expert's action plus
     N(0, action_noise) while the datasets keep the expert's own, so they show corrections; 0 records clean."""
+    slip_rate: float = 0.0
+    """Recording with slips (`record-kitchen --slip-rate`): that share of the episodes has the arm pushed once while
+    it holds the handle, so some demonstrations show the expert grasping a lost handle again; 0 records none."""
 
     def __post_init__(self) -> None:
         unknown = [layout for layout in self.layouts if layout not in LAYOUT_NOISE]

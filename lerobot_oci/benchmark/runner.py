@@ -114,6 +114,7 @@ def record_datasets(budget: Budget, layout: Layout, workers: int) -> None:
                 image_size=budget.image_size,
                 layout_noise=LAYOUT_NOISE[kitchen_layout],
                 action_noise=budget.action_noise,
+                slip_rate=budget.slip_rate,
                 workers=workers,
                 use_videos=False,
             )

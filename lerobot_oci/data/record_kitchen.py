@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import platform
 import signal
@@ -29,7 +30,7 @@ from lerobot_oci.data.features import add_episode, camera_feature, vector_featur
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
 from lerobot_oci.envs.kitchen.constants import KITCHEN_FPS
 from lerobot_oci.envs.kitchen.state import write_first_environment_states
-from lerobot_oci.envs.kitchen.tasks import resolve_tasks
+from lerobot_oci.envs.kitchen.tasks import TASKS, resolve_tasks
 
 DEFAULT_REPO_ID = "local/kitchen"
 RECORDING_FILE = "meta/kitchen_recording.json"
@@ -50,6 +51,8 @@ class Episode:
     kitchen_offset: list[float]
     first_environment_state: list[float]
     first_boxes: dict[str, dict[str, list[float]]]
+    regrasps: int = 0
+    """How often the expert grasped a handle again after it slipped out (only episodes with slips have any)."""
 
     def images_at(self, index: int) -> dict[str, np.ndarray]:
         return {view: images[index] for view, images in self.frames.items()}
@@ -71,19 +74,23 @@ class RecordingReport:
         lines = [f"wrote {len(self.episodes)} episodes to {self.root} ({self.repo_id})"]
         for task, kept in self.kept.items():
             attempts = self.attempts[task]
-            lines.append(f"  {task}: kept {kept} of {attempts} expert attempts ({100 * kept / attempts:.0f} %)")
+            regrasped = sum(e["regrasps"] > 0 for e in self.episodes if e["task"] == task)
+            again = f", {regrasped} with a handle grasped again" if regrasped else ""
+            lines.append(f"  {task}: kept {kept} of {attempts} expert attempts ({100 * kept / attempts:.0f} %){again}")
         return "\n".join(lines)
 
 
 _worker_env = None
 _worker_expert = None
-_worker_action_noise = 0.0
+_worker_perturbation: dict[str, float] = {}  # the rollouts' `action_noise` and `slip_rate` (see `expert.rollout`)
+RECOVERY_HORIZON = 1.5
+"""With slips, an episode may take this many times its task's horizon: a re-grasp costs 10-40 steps."""
 
 
-def _init_worker(env_kwargs: dict, action_noise: float) -> None:
+def _init_worker(env_kwargs: dict, perturbation: dict[str, float]) -> None:
     """Each worker process builds its own simulator and renderer once."""
-    global _worker_env, _worker_expert, _worker_action_noise
-    _worker_action_noise = action_noise
+    global _worker_env, _worker_expert, _worker_perturbation
+    _worker_perturbation = perturbation
     from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
     from lerobot_oci.envs.kitchen.expert import ScriptedExpert
 
@@ -110,7 +117,8 @@ def _record_one(job: tuple[str, int]) -> Episode | None:
         states.append(observation["agent_pos"])
         actions.append(action)
 
-    success, _ = rollout(env, _worker_expert, seed, task=task, on_step=keep, action_noise=_worker_action_noise)
+    horizon = _recording_horizon([task], _worker_perturbation["slip_rate"])
+    success, _ = rollout(env, _worker_expert, seed, task=task, on_step=keep, horizon=horizon, **_worker_perturbation)
     if not success:
         return None
     return Episode(
@@ -123,7 +131,15 @@ def _record_one(job: tuple[str, int]) -> Episode | None:
         kitchen_offset=[float(x) for x in env.kitchen_offset],
         first_environment_state=first["state"],
         first_boxes=first["boxes"],
+        regrasps=_worker_expert.regrasps,
     )
+
+
+def _recording_horizon(tasks: list[str], slip_rate: float) -> int | None:
+    """The longest a recorded episode of these tasks may take: their own horizon (None) unless it may slip."""
+    if slip_rate <= 0:
+        return None
+    return math.ceil(RECOVERY_HORIZON * max(TASKS[task].max_episode_steps for task in tasks))
 
 
 def kitchen_features(views: list[str], image_size: int, use_videos: bool = True) -> dict:
@@ -143,6 +159,7 @@ def record_kitchen(
     image_size: int = 128,
     layout_noise: float = 0.0,
     action_noise: float = 0.0,
+    slip_rate: float = 0.0,
     seed: int = 0,
     workers: int = 2,
     max_attempts_per_episode: int = 4,
@@ -151,13 +168,17 @@ def record_kitchen(
     """Record `episodes_per_task` successful expert episodes of every task into a new dataset at `root`.
 
     `action_noise` > 0 records DART-style (see `expert.rollout`): the arm executes the expert's action plus
-    noise, the dataset keeps the expert's action, so the demonstrations include corrections."""
+    noise, the dataset keeps the expert's action, so the demonstrations include corrections. `slip_rate` > 0
+    has that share of the episodes pushed once while holding the handle, so some show it re-grasped (and may
+    take up to `RECOVERY_HORIZON` times their task's horizon)."""
     task_list = [task.name for task in resolve_tasks(tasks)]
     views = resolve_camera_views(camera_views)
     if episodes_per_task < 1:
         raise ValueError("episodes_per_task must be at least 1")
     if action_noise < 0:
         raise ValueError(f"action_noise is a standard deviation, so it cannot be negative (got {action_noise})")
+    if not 0 <= slip_rate <= 1:
+        raise ValueError(f"slip_rate is the share of episodes that slip, between 0 and 1 (got {slip_rate})")
     root = Path(root)
     if root.exists():
         raise FileExistsError(f"{root} already exists; LeRobot datasets are created in a new folder")
@@ -168,12 +189,20 @@ def record_kitchen(
         "image_size": image_size,
         "layout_noise": layout_noise,
         "action_noise": action_noise,
+        "slip_rate": slip_rate,
         "seed": seed,
         "command": " ".join(sys.argv),
         "python": platform.python_version(),
     }
     report = RecordingReport(root=str(root), repo_id=repo_id, settings=settings)
-    env_kwargs = {"task": "all", "camera_views": views, "image_size": image_size, "layout_noise": layout_noise}
+    env_kwargs = {
+        "task": "all",
+        "camera_views": views,
+        "image_size": image_size,
+        "layout_noise": layout_noise,
+        "episode_length": _recording_horizon(task_list, slip_rate),
+    }
+    perturbation = {"action_noise": action_noise, "slip_rate": slip_rate}
     dataset = LeRobotDataset.create(
         repo_id,
         fps=KITCHEN_FPS,
@@ -195,7 +224,7 @@ def record_kitchen(
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous_handler = signal.signal(signal.SIGTERM, _exit_on_sigterm) if in_main_thread else None
     try:
-        with context.Pool(workers, initializer=_init_worker, initargs=(env_kwargs, action_noise)) as pool:
+        with context.Pool(workers, initializer=_init_worker, initargs=(env_kwargs, perturbation)) as pool:
             while any(report.kept[t] + len(ready[t]) < episodes_per_task for t in task_list):
                 jobs = []
                 for task in task_list:
@@ -246,6 +275,7 @@ def _episode_record(index: int, episode: Episode) -> dict:
         "length": len(episode.actions),
         "kitchen_offset": episode.kitchen_offset,
         "first_boxes": episode.first_boxes,
+        "regrasps": episode.regrasps,
     }
 
 
@@ -262,6 +292,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=0.0,
         help="record DART-style: add N(0, this) to the arm's executed actions, keep the expert's (e.g. 0.1)",
+    )
+    parser.add_argument(
+        "--slip-rate",
+        type=float,
+        default=0.0,
+        help="push the arm once in this share of the episodes while it holds the handle, so some show a re-grasp",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
@@ -282,6 +318,7 @@ def run(args: argparse.Namespace) -> int:
             image_size=args.image_size,
             layout_noise=args.layout_noise,
             action_noise=args.action_noise,
+            slip_rate=args.slip_rate,
             seed=args.seed,
             workers=args.workers,
             use_videos=not args.images,

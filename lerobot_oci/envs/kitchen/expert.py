@@ -2,8 +2,10 @@
 
 It reads the simulator's true state: approach the handle along the gripper's axis, close the fingers, then
 follow the handle's arc (or line) with the joint as the feedback signal, so a door that lags is pulled on
-rather than left behind. Actions are joint-position increments that fold in gravity compensation
-(`qfrc_bias` over the servo gain), because the env's position servos have none.
+rather than left behind. A handle that slips out of the fingers is grasped again: back to the arm's posture
+at the pre-grasp point, then approach, insert and close as the first time. Actions are joint-position
+increments that fold in gravity compensation (`qfrc_bias` over the servo gain), because the env's position
+servos have none.
 """
 
 from __future__ import annotations
@@ -27,6 +29,17 @@ ARM_ONLY = 7
 STALL = 0.002
 CLOSE_STEPS = 3
 FINGER_OPEN, FINGER_CLOSED = 0.04, 0.0
+EMPTY_GRIP = 0.005
+"""A finger joint (metres from closed) below this holds nothing: in the recorded demonstrations every handle and knob
+keeps it at 8 mm or more while the expert closes on it (the hinged cabinet's bar; the burner's knob 3 cm), so
+fingers closed further than this have let the handle slip out of them."""
+# Back at the pre-grasp posture once no arm joint is further than this from it (radians).
+RETREAT_TOLERANCE = 0.05
+# A DART-style slip (`rollout(slip_rate=...)`): the arm is pushed by this much (norm over its 7 action entries)
+# for SLIP_STEPS steps, starting at a follow step drawn from SLIP_WINDOW, while it holds the handle.
+SLIP_PUSH = 1.5
+SLIP_STEPS = 4
+SLIP_WINDOW = (2, 12)
 # How far ahead of the joint's current position each step aims (radians, or metres for the slide door), and
 # how much of the handle's turn the gripper turns with: a round bar may turn inside the closed fingers, which
 # keeps the arm away from its joint limits; a knob must be turned by the wrist.
@@ -64,22 +77,45 @@ class ScriptedExpert:
         self.reset()
 
     def reset(self) -> None:
+        self._start_grasp()
+        self.grasp_in_site: tuple[np.ndarray, np.ndarray, float] | None = None
+        self.pre_grasp_posture: np.ndarray | None = None
+        self.regrasps = 0
+
+    def _start_grasp(self) -> None:
         self.phase = "approach"
         self.close_steps = 0
         self.inserted = 0.0
         self.last_position: np.ndarray | None = None
-        self.grasp_in_site: tuple[np.ndarray, np.ndarray, float] | None = None
 
     def act(self) -> np.ndarray:
         task = self.env.current_task
+        if self.phase == "follow" and finger_opening(self.data) < EMPTY_GRIP:
+            self._start_grasp()
+            self.phase = "retreat"
+            self.regrasps += 1
+        if self.phase == "retreat":
+            # Back in joint space: a Cartesian approach from wherever the handle was lost can land the IK on
+            # another branch, one whose wrist runs into the light-switch panel above the burner knobs.
+            arm = self.data.qpos[:ARM_ONLY]
+            if np.max(np.abs(arm - self.pre_grasp_posture)) >= RETREAT_TOLERANCE:
+                return self._action(np.concatenate([self.pre_grasp_posture, [FINGER_OPEN, FINGER_OPEN]]))
+            self.phase = "approach"
         position, rotation = self.env.kinematics.pose(self.data)
-        handle, grasp_rotation = grasp_pose(self.model, self.data, task)
+        if self.grasp_in_site is None:
+            handle, grasp_rotation = grasp_pose(self.model, self.data, task)
+        else:
+            # A re-grasp holds the handle where the first grasp did, turned with it as the follow would be, so
+            # the wrist grips a turned knob the same way and has the rest of its range for the rest of the turn.
+            handle, grasp_rotation = self._follow(0.0)
         pre = pre_line(handle, grasp_rotation, task.approach_distance)
         fingers = FINGER_OPEN
         if self.phase == "approach":
             target_pos, target_rot = _step_towards(position, pre, APPROACH_STEP), grasp_rotation
             if np.linalg.norm(position - pre) < GRASP_TOLERANCE:
                 self.phase = "insert"
+                if self.pre_grasp_posture is None:
+                    self.pre_grasp_posture = self.data.qpos[:ARM_ONLY].copy()
         if self.phase == "insert":
             self.inserted = min(task.approach_distance, self.inserted + INSERT_STEP)
             target_pos, target_rot = (
@@ -95,7 +131,8 @@ class ScriptedExpert:
             self.close_steps += 1
             if self.close_steps >= CLOSE_STEPS:
                 self.phase = "follow"
-                self.grasp_in_site = self._grasp_in_site(position, rotation)
+                if self.grasp_in_site is None:
+                    self.grasp_in_site = self._grasp_in_site(position, rotation)
         if self.phase == "follow":
             target_pos, target_rot = self._follow(JOINT_LEAD[task.name])
             fingers = FINGER_CLOSED
@@ -135,6 +172,11 @@ class ScriptedExpert:
         return np.clip((ctrl - robot._last_robot_qpos[:ARM_JOINTS]) / scale, -1.0, 1.0).astype(np.float32)
 
 
+def finger_opening(data: mujoco.MjData) -> float:
+    """The first finger joint's position (metres; 0.04 is open, 0 closed)."""
+    return float(data.qpos[ARM_ONLY])
+
+
 def _step_towards(position: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
     delta = goal - position
     norm = np.linalg.norm(delta)
@@ -153,6 +195,8 @@ def rollout(
     task: str | None = None,
     on_step: Callable[[dict[str, Any], np.ndarray], None] | None = None,
     action_noise: float = 0.0,
+    slip_rate: float = 0.0,
+    horizon: int | None = None,
 ) -> tuple[bool, int]:
     """Run one expert episode from `reset(seed)`; `on_step(observation, action)` sees every acted-on frame.
     Returns whether it succeeded (strictly) and how many steps it took.
@@ -160,20 +204,40 @@ def rollout(
     With `action_noise` > 0 the env executes the expert's arm action plus Gaussian noise of that standard
     deviation (action units, seeded by `seed`) while `on_step` still gets the expert's own action: DART's
     recipe, so the demonstrations show the expert correcting from states a slightly wrong policy reaches.
-    The fingers get no noise, since the expert never re-grasps a dropped handle.
+    The fingers get no noise. With `slip_rate` > 0 that share of episodes also has the arm pushed once while it
+    holds the handle (`SLIP_PUSH`, `SLIP_STEPS`), which can pull the handle out of the fingers; the labels
+    then show the expert grasping it again, the recovery a policy that lost its grip needs. Such an episode
+    takes longer, so `horizon` (at most the env's own) can be set above the task's for recording.
     """
     obs, _ = env.reset(seed=seed, options={"task": task} if task else None)
     expert.reset()
+    limit = horizon or env.horizon
     noise = np.random.default_rng(seed)
-    for step in range(1, env.horizon + 1):
+    slip_at, push = _draw_slip(seed, slip_rate)
+    follow_steps, pushed = 0, 0
+    for step in range(1, limit + 1):
         action = expert.act()
         if on_step is not None:
             on_step(obs, action)
         executed = action.copy()
         if action_noise > 0:
             executed[:ARM_ONLY] += noise.normal(0.0, action_noise, ARM_ONLY)
-            executed = np.clip(executed, -1.0, 1.0)
-        obs, _, terminated, truncated, _ = env.step(executed)
+        follow_steps += expert.phase == "follow"
+        # Once begun, the push lasts its steps even if the expert has already noticed the handle is gone.
+        if slip_at is not None and follow_steps >= slip_at and pushed < SLIP_STEPS:
+            executed[:ARM_ONLY] += push
+            pushed += 1
+        obs, _, terminated, truncated, _ = env.step(np.clip(executed, -1.0, 1.0))
         if terminated or truncated:
             return bool(terminated), step
-    return False, env.horizon
+    return False, limit
+
+
+def _draw_slip(seed: int, slip_rate: float) -> tuple[int | None, np.ndarray]:
+    """Whether this episode slips (the follow step the push starts at, else None) and the push. Its own random
+    stream, so an episode's action noise is the same with slips as without."""
+    draws = np.random.default_rng([seed, 1])
+    if slip_rate <= 0 or draws.random() >= slip_rate:
+        return None, np.zeros(ARM_ONLY)
+    direction = draws.normal(size=ARM_ONLY)
+    return int(draws.integers(*SLIP_WINDOW)), SLIP_PUSH * direction / np.linalg.norm(direction)
