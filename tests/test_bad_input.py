@@ -99,6 +99,11 @@ CASES = {
         ["record-kitchen", "--root=x", "--action-noise=-0.1"],
         "record-kitchen: action_noise is a standard deviation, so it cannot be negative",
     ),
+    "record: slip rate above 1": (
+        "oci",
+        ["record-kitchen", "--root=x", "--slip-rate=2"],
+        "record-kitchen: slip_rate is the share of episodes that slip, between 0 and 1",
+    ),
     "record: no episodes": ("oci", ["record-kitchen", "--root=x", "--episodes-per-task=0"], "at least 1"),
 }
 

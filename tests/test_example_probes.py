@@ -122,12 +122,13 @@ def test_failures_are_sorted_into_never_moved_and_stopped_short():
     }
 
 
-def test_the_long_task_probe_records_its_tasks_with_the_action_noise_it_is_given(tmp_path, monkeypatch):
+def test_the_long_task_probe_records_its_tasks_with_the_action_noise_and_slips_it_is_given(tmp_path, monkeypatch):
     from lerobot_oci.benchmark.runner import Layout, plan, record_datasets
     from lerobot_oci.data import record_kitchen
 
     probe = _example("probe_long_tasks")
-    args = probe.parse_args(["--out", str(tmp_path), "--action-noise", "0.05", "--tasks", "microwave"])
+    argv = ["--out", str(tmp_path), "--action-noise", "0.05", "--slip-rate", "0.5", "--tasks", "microwave"]
+    args = probe.parse_args(argv)
     recorded = []
 
     def record(root, **settings):
@@ -136,7 +137,8 @@ def test_the_long_task_probe_records_its_tasks_with_the_action_noise_it_is_given
 
     monkeypatch.setattr(record_kitchen, "record_kitchen", record)
     record_datasets(probe.probe_budget(args), Layout(tmp_path), workers=2)
-    assert [(s["tasks"], s["action_noise"], s["episodes_per_task"]) for s in recorded] == [("microwave", 0.05, 25)]
+    settings = [(s["tasks"], s["action_noise"], s["slip_rate"], s["episodes_per_task"]) for s in recorded]
+    assert settings == [("microwave", 0.05, 0.5, 25)]
     assert [c.key for c in plan(probe.probe_budget(args))] == ["plain-none-fixed-left-25demos-seed0"]
 
 

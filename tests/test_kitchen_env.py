@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 
 from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-from lerobot_oci.envs.kitchen.expert import ScriptedExpert, rollout
+from lerobot_oci.envs.kitchen.expert import SLIP_PUSH, SLIP_STEPS, ScriptedExpert, draw_slip, rollout
 from lerobot_oci.envs.kitchen.scene import SceneCamera
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.instruction import ROBOT_NAME, box_iou
@@ -105,6 +105,68 @@ def test_action_noise_perturbs_what_the_arm_executes_but_not_the_labels_or_the_f
     for label, action in zip(labels, executed, strict=True):
         np.testing.assert_allclose(expert.act(), label, atol=1e-6)
         env.step(action)
+
+
+@pytest.fixture(scope="module")
+def slipping_env():
+    """A hinged-cabinet env with room for a re-grasp (the recorder's 1.5 times the task's 80 steps)."""
+    env = FrankaKitchenEnv(task="hinge_cabinet", camera_views="left", image_size=32, episode_length=120)
+    yield env
+    env.close()
+
+
+# Seed 1 of the hinged cabinet: the push pulls the bar out of the fingers.
+SLIPPING_SEED = 1
+
+
+def _rollout_recording(env, monkeypatch, **perturbation):
+    """The expert's labels, what the arm executed, the success and the expert's re-grasps of one rollout."""
+    labels, executed = [], []
+    step = env.step
+
+    def record_step(action):
+        executed.append(np.array(action))
+        return step(action)
+
+    monkeypatch.setattr(env, "step", record_step)
+    expert = ScriptedExpert(env)
+    success, _ = rollout(
+        env, expert, SLIPPING_SEED, on_step=lambda observation, action: labels.append(action.copy()), **perturbation
+    )
+    monkeypatch.setattr(env, "step", step)
+    return np.stack(labels), np.stack(executed), success, expert.regrasps
+
+
+def test_a_slip_pushes_only_the_arm_once_for_its_steps(slipping_env, monkeypatch):
+    _, push = draw_slip(SLIPPING_SEED, 1.0)
+    assert np.linalg.norm(push) == pytest.approx(SLIP_PUSH)
+    labels, executed, _, _ = _rollout_recording(slipping_env, monkeypatch, slip_rate=1.0, horizon=120)
+    pushed = np.flatnonzero(np.abs(executed[:, :7] - labels[:, :7]).max(axis=1) > 1e-6)
+    assert len(pushed) == SLIP_STEPS and np.all(np.diff(pushed) == 1), "one push, for SLIP_STEPS steps in a row"
+    inside = np.abs(executed[pushed, :7]) < 1.0  # entries the [-1, 1] clip left alone
+    assert inside.sum() >= SLIP_STEPS
+    np.testing.assert_allclose(
+        (executed[pushed, :7] - labels[pushed, :7])[inside], np.broadcast_to(push, inside.shape)[inside], atol=1e-6
+    )
+    np.testing.assert_array_equal(executed[:, 7:], labels[:, 7:])  # the fingers: exactly the expert's
+    assert draw_slip(SLIPPING_SEED, 0.0)[0] is None
+    clean_labels, clean_executed, _, _ = _rollout_recording(slipping_env, monkeypatch, slip_rate=0.0, horizon=120)
+    np.testing.assert_array_equal(clean_executed, clean_labels)
+
+
+def test_the_expert_grasps_again_a_handle_that_slipped_out_of_its_fingers(slipping_env, monkeypatch):
+    labels, _, success, regrasps = _rollout_recording(slipping_env, monkeypatch, slip_rate=1.0, horizon=120)
+    assert regrasps == 1 and success, "the push pulled the bar out; the expert took it again and opened the door"
+    # After the slip the labels open the fingers again (a finger increment above 0.1; a held or still gripper's
+    # jitters by 0.01), which only a re-grasp does: in a clean episode they close once and stay closed.
+    assert np.any(labels[_first_close(labels) :, 7] > 0.1), "the fingers open again after the first close"
+    clean_labels, _, clean_success, clean_regrasps = _rollout_recording(slipping_env, monkeypatch, horizon=120)
+    assert clean_success and clean_regrasps == 0
+    assert not np.any(clean_labels[_first_close(clean_labels) :, 7] > 0.1)
+
+
+def _first_close(labels: np.ndarray) -> int:
+    return int(np.flatnonzero(labels[:, 7] < -0.1)[0])
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))

@@ -213,7 +213,7 @@ def rollout(
     expert.reset()
     limit = horizon or env.horizon
     noise = np.random.default_rng(seed)
-    slip_at, push = _draw_slip(seed, slip_rate)
+    slip_at, push = draw_slip(seed, slip_rate)
     follow_steps, pushed = 0, 0
     for step in range(1, limit + 1):
         action = expert.act()
@@ -233,7 +233,7 @@ def rollout(
     return False, limit
 
 
-def _draw_slip(seed: int, slip_rate: float) -> tuple[int | None, np.ndarray]:
+def draw_slip(seed: int, slip_rate: float) -> tuple[int | None, np.ndarray]:
     """Whether this episode slips (the follow step the push starts at, else None) and the push. Its own random
     stream, so an episode's action noise is the same with slips as without."""
     draws = np.random.default_rng([seed, 1])
