@@ -119,7 +119,7 @@ def slipping_env():
 SLIPPING_SEED = 1
 
 
-def _rollout_recording(env, monkeypatch, **perturbation):
+def _rollout_recording(env, monkeypatch, regrasp=True, **perturbation):
     """The expert's labels, what the arm executed, the success and the expert's re-grasps of one rollout."""
     labels, executed = [], []
     step = env.step
@@ -129,7 +129,7 @@ def _rollout_recording(env, monkeypatch, **perturbation):
         return step(action)
 
     monkeypatch.setattr(env, "step", record_step)
-    expert = ScriptedExpert(env)
+    expert = ScriptedExpert(env, regrasp=regrasp)
     success, _ = rollout(
         env, expert, SLIPPING_SEED, on_step=lambda observation, action: labels.append(action.copy()), **perturbation
     )
@@ -163,6 +163,11 @@ def test_the_expert_grasps_again_a_handle_that_slipped_out_of_its_fingers(slippi
     clean_labels, _, clean_success, clean_regrasps = _rollout_recording(slipping_env, monkeypatch, horizon=120)
     assert clean_success and clean_regrasps == 0
     assert not np.any(clean_labels[_first_close(clean_labels) :, 7] > 0.1)
+    # Without `regrasp` (clean and DART-style recordings) the slipped episode is lost, as it always was.
+    _, _, kept_success, kept_regrasps = _rollout_recording(
+        slipping_env, monkeypatch, regrasp=False, slip_rate=1.0, horizon=120
+    )
+    assert not kept_success and kept_regrasps == 0
 
 
 def _first_close(labels: np.ndarray) -> int:

@@ -70,6 +70,30 @@ def test_recording_refuses_bad_input_before_writing(tmp_path):
         record_kitchen(tmp_path / "taken", episodes_per_task=1)
 
 
+def test_a_recording_with_slips_keeps_the_re_grasp_past_the_tasks_horizon():
+    """A worker recording with slips re-grasps (the slipped hinged-cabinet seed of test_kitchen_env) and keeps
+    the episode though it runs past the task's 80 steps: it may take RECOVERY_HORIZON times as long."""
+    from lerobot_oci.data import record_kitchen as recorder
+
+    tasks = ["hinge_cabinet"]
+    env_kwargs = {"task": "all", "camera_views": ["left"], "image_size": 32, "layout_noise": 0.0}
+    recorder._init_worker(
+        {**env_kwargs, "episode_length": recorder._recording_horizon(tasks, 1.0)},
+        {"action_noise": 0.0, "slip_rate": 1.0},
+    )
+    try:
+        episode = recorder._record_one(("hinge_cabinet", 1))
+    finally:
+        recorder._worker_env.close()
+    assert episode is not None and episode.regrasps == 1
+    assert (
+        TASKS["hinge_cabinet"].max_episode_steps
+        < len(episode.actions)
+        <= 1.5 * TASKS["hinge_cabinet"].max_episode_steps
+    )
+    assert recorder._recording_horizon(tasks, 0.0) is None, "without slips, the task's own horizon"
+
+
 def test_a_terminated_recording_takes_its_workers_with_it(tmp_path):
     """`kill` (SIGTERM) on a recording must not leave its two simulator workers running."""
     command = [str(BIN / "lerobot-oci"), "record-kitchen", "--root", str(tmp_path / "demos"), "--tasks", "light_switch"]

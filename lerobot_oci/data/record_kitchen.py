@@ -95,7 +95,7 @@ def _init_worker(env_kwargs: dict, perturbation: dict[str, float]) -> None:
     from lerobot_oci.envs.kitchen.expert import ScriptedExpert
 
     _worker_env = FrankaKitchenEnv(**env_kwargs)
-    _worker_expert = ScriptedExpert(_worker_env)
+    _worker_expert = ScriptedExpert(_worker_env, regrasp=perturbation["slip_rate"] > 0)
 
 
 def _record_one(job: tuple[str, int]) -> Episode | None:

@@ -2,8 +2,9 @@
 
 It reads the simulator's true state: approach the handle along the gripper's axis, close the fingers, then
 follow the handle's arc (or line) with the joint as the feedback signal, so a door that lags is pulled on
-rather than left behind. A handle that slips out of the fingers is grasped again: back to the arm's posture
-at the pre-grasp point, then approach, insert and close as the first time. Actions are joint-position
+rather than left behind. With `regrasp`, a handle that slips out of the fingers is grasped again: back to the
+arm's posture at the pre-grasp point, then approach, insert and close as the first time (off by default, so
+clean and DART-style recordings keep the episodes they had). Actions are joint-position
 increments that fold in gravity compensation (`qfrc_bias` over the servo gain), because the env's position
 servos have none.
 """
@@ -70,8 +71,9 @@ FOLLOW_ROTATION_WEIGHT = {
 class ScriptedExpert:
     """Closed-loop expert over a `FrankaKitchenEnv`; call `reset()` after each env reset, then `act()`."""
 
-    def __init__(self, env: FrankaKitchenEnv):
+    def __init__(self, env: FrankaKitchenEnv, regrasp: bool = False):
         self.env = env
+        self.regrasp = regrasp
         self.model, self.data = env.model, env.data
         self.gain = self.model.actuator_gainprm[:ARM_JOINTS, 0].copy()
         self.reset()
@@ -90,7 +92,7 @@ class ScriptedExpert:
 
     def act(self) -> np.ndarray:
         task = self.env.current_task
-        if self.phase == "follow" and finger_opening(self.data) < EMPTY_GRIP:
+        if self.regrasp and self.phase == "follow" and finger_opening(self.data) < EMPTY_GRIP:
             self._start_grasp()
             self.phase = "retreat"
             self.regrasps += 1
@@ -205,8 +207,8 @@ def rollout(
     deviation (action units, seeded by `seed`) while `on_step` still gets the expert's own action: DART's
     recipe, so the demonstrations show the expert correcting from states a slightly wrong policy reaches.
     The fingers get no noise. With `slip_rate` > 0 that share of episodes also has the arm pushed once while it
-    holds the handle (`SLIP_PUSH`, `SLIP_STEPS`), which can pull the handle out of the fingers; the labels
-    then show the expert grasping it again, the recovery a policy that lost its grip needs. Such an episode
+    holds the handle (`SLIP_PUSH`, `SLIP_STEPS`), which can pull the handle out of the fingers; an expert with
+    `regrasp` then grasps it again, in labels that show the recovery a policy that lost its grip needs. Such an episode
     takes longer, so `horizon` (at most the env's own) can be set above the task's for recording.
     """
     obs, _ = env.reset(seed=seed, options={"task": task} if task else None)
