@@ -76,8 +76,8 @@ def test_same_seed_same_first_observation_and_expert_episode(env):
     assert not np.array_equal(first_a["agent_pos"], first_c["agent_pos"])
 
 
-def test_action_noise_perturbs_what_the_arm_executes_but_not_the_labels_or_the_fingers(env, monkeypatch):
-    sigma = 0.1
+def _rollout_recording(env, monkeypatch, seed, task=None, regrasp=False, **perturbation):
+    """The expert's labels, what the arm executed, the success and the expert's re-grasps of one rollout."""
     labels, executed = [], []
     step = env.step
 
@@ -86,12 +86,17 @@ def test_action_noise_perturbs_what_the_arm_executes_but_not_the_labels_or_the_f
         return step(action)
 
     monkeypatch.setattr(env, "step", record_step)
+    expert = ScriptedExpert(env, regrasp=regrasp)
+    success, _ = rollout(
+        env, expert, seed, task=task, on_step=lambda _, action: labels.append(action.copy()), **perturbation
+    )
+    monkeypatch.setattr(env, "step", step)
+    return np.stack(labels), np.stack(executed), success, expert.regrasps
 
-    def keep(observation, action):
-        labels.append(action.copy())
 
-    rollout(env, ScriptedExpert(env), 7, task="light_switch", on_step=keep, action_noise=sigma)
-    labels, executed = np.stack(labels), np.stack(executed)
+def test_action_noise_perturbs_what_the_arm_executes_but_not_the_labels_or_the_fingers(env, monkeypatch):
+    sigma = 0.1
+    labels, executed, _, _ = _rollout_recording(env, monkeypatch, 7, task="light_switch", action_noise=sigma)
     inside = np.abs(executed[:, :7]) < 1.0  # entries the [-1, 1] clip left alone
     difference = (executed[:, :7] - labels[:, :7])[inside]
     assert abs(difference.std() - sigma) < 0.03 and abs(difference.mean()) < 0.03, "N(0, sigma) on the arm"
@@ -99,7 +104,6 @@ def test_action_noise_perturbs_what_the_arm_executes_but_not_the_labels_or_the_f
 
     # And the labels are the expert's own actions on the states the noisy episode reached: replaying the
     # executed actions from the same reset makes the expert say the same thing at every step.
-    monkeypatch.setattr(env, "step", step)
     expert = ScriptedExpert(env)
     env.reset(seed=7, options={"task": "light_switch"})
     for label, action in zip(labels, executed, strict=True):
@@ -119,28 +123,12 @@ def slipping_env():
 SLIPPING_SEED = 1
 
 
-def _rollout_recording(env, monkeypatch, regrasp=True, **perturbation):
-    """The expert's labels, what the arm executed, the success and the expert's re-grasps of one rollout."""
-    labels, executed = [], []
-    step = env.step
-
-    def record_step(action):
-        executed.append(np.array(action))
-        return step(action)
-
-    monkeypatch.setattr(env, "step", record_step)
-    expert = ScriptedExpert(env, regrasp=regrasp)
-    success, _ = rollout(
-        env, expert, SLIPPING_SEED, on_step=lambda observation, action: labels.append(action.copy()), **perturbation
-    )
-    monkeypatch.setattr(env, "step", step)
-    return np.stack(labels), np.stack(executed), success, expert.regrasps
-
-
 def test_a_slip_pushes_only_the_arm_once_for_its_steps(slipping_env, monkeypatch):
     _, push = draw_slip(SLIPPING_SEED, 1.0)
     assert np.linalg.norm(push) == pytest.approx(SLIP_PUSH)
-    labels, executed, _, _ = _rollout_recording(slipping_env, monkeypatch, slip_rate=1.0, horizon=120)
+    labels, executed, _, _ = _rollout_recording(
+        slipping_env, monkeypatch, SLIPPING_SEED, regrasp=True, slip_rate=1.0, horizon=120
+    )
     pushed = np.flatnonzero(np.abs(executed[:, :7] - labels[:, :7]).max(axis=1) > 1e-6)
     assert len(pushed) == SLIP_STEPS and np.all(np.diff(pushed) == 1), "one push, for SLIP_STEPS steps in a row"
     inside = np.abs(executed[pushed, :7]) < 1.0  # entries the [-1, 1] clip left alone
@@ -150,22 +138,28 @@ def test_a_slip_pushes_only_the_arm_once_for_its_steps(slipping_env, monkeypatch
     )
     np.testing.assert_array_equal(executed[:, 7:], labels[:, 7:])  # the fingers: exactly the expert's
     assert draw_slip(SLIPPING_SEED, 0.0)[0] is None
-    clean_labels, clean_executed, _, _ = _rollout_recording(slipping_env, monkeypatch, slip_rate=0.0, horizon=120)
+    clean_labels, clean_executed, _, _ = _rollout_recording(
+        slipping_env, monkeypatch, SLIPPING_SEED, regrasp=True, slip_rate=0.0, horizon=120
+    )
     np.testing.assert_array_equal(clean_executed, clean_labels)
 
 
 def test_the_expert_grasps_again_a_handle_that_slipped_out_of_its_fingers(slipping_env, monkeypatch):
-    labels, _, success, regrasps = _rollout_recording(slipping_env, monkeypatch, slip_rate=1.0, horizon=120)
+    labels, _, success, regrasps = _rollout_recording(
+        slipping_env, monkeypatch, SLIPPING_SEED, regrasp=True, slip_rate=1.0, horizon=120
+    )
     assert regrasps == 1 and success, "the push pulled the bar out; the expert took it again and opened the door"
     # After the slip the labels open the fingers again (a finger increment above 0.1; a held or still gripper's
     # jitters by 0.01), which only a re-grasp does: in a clean episode they close once and stay closed.
     assert np.any(labels[_first_close(labels) :, 7] > 0.1), "the fingers open again after the first close"
-    clean_labels, _, clean_success, clean_regrasps = _rollout_recording(slipping_env, monkeypatch, horizon=120)
+    clean_labels, _, clean_success, clean_regrasps = _rollout_recording(
+        slipping_env, monkeypatch, SLIPPING_SEED, regrasp=True, horizon=120
+    )
     assert clean_success and clean_regrasps == 0
     assert not np.any(clean_labels[_first_close(clean_labels) :, 7] > 0.1)
     # Without `regrasp` (clean and DART-style recordings) the slipped episode is lost, as it always was.
     _, _, kept_success, kept_regrasps = _rollout_recording(
-        slipping_env, monkeypatch, regrasp=False, slip_rate=1.0, horizon=120
+        slipping_env, monkeypatch, SLIPPING_SEED, slip_rate=1.0, horizon=120
     )
     assert not kept_success and kept_regrasps == 0
 
