@@ -298,6 +298,27 @@ def test_a_folder_holds_one_budget_whose_grid_may_grow(tmp_path):
         check_budget(before_noise, _budget(action_noise=0.05))
 
 
+def test_shards_started_together_prepare_the_data_one_at_a_time(tmp_path):
+    """A second shard waits while the first records and annotates, so two never write one dataset at once."""
+    import threading
+
+    from lerobot_oci.benchmark.runner import preparing_alone
+
+    order = []
+
+    def second_shard() -> None:
+        with preparing_alone(tmp_path):
+            order.append("second prepares")
+
+    with preparing_alone(tmp_path):
+        second = threading.Thread(target=second_shard)
+        second.start()
+        second.join(timeout=0.5)  # long enough for an unlocked second shard to get in
+        order.append("first done")
+    second.join(timeout=10)
+    assert order == ["first done", "second prepares"]
+
+
 def test_box_shift_moves_every_box_by_the_same_offset_inside_the_image():
     text = (
         "Open the microwave [0.000, 0.398, 0.242, 0.684]. The microwave is on the left of the robotic arm "

@@ -3,6 +3,8 @@ every cell with LeRobot's own CLIs, saving each finished cell at once so a rerun
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import os
@@ -37,6 +39,7 @@ from lerobot_oci.benchmark.sensitivity import box_sensitivity
 from lerobot_oci.benchmark.variants import backends_for, resolve_variants
 
 COMPLETE_MARKER = ".benchmark_complete"
+PREPARE_LOCK = ".preparing.lock"
 BACKENDS_FILE = "backends.json"
 BIN = Path(sys.executable).parent
 DEFAULT_CHECKPOINT_EVERY = 500
@@ -271,6 +274,16 @@ def _stale(layout: Layout, cell: Cell) -> dict | None:
     return record if record is not None and not evaluated_as_now(record) else None
 
 
+@contextlib.contextmanager
+def preparing_alone(out: Path):
+    """Hold `out`'s preparation lock: shards started together on a fresh machine would otherwise record (and
+    annotate) the same dataset into one folder at once; the later shards wait, then find the data ready."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / PREPARE_LOCK, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this process dies
+        yield
+
+
 def run_benchmark(
     budget: Budget,
     out: Path,
@@ -288,11 +301,12 @@ def run_benchmark(
     out = Path(out)
     chosen = selected_cells(budget, shard, rows)
     layout = Layout(out, cells)
-    record_datasets(budget, layout, workers=max(2, workers))
-    for kitchen_layout in budget.layouts:
-        for view in budget.views:
-            check_held_out(layout.data(kitchen_layout, view), EVAL_SEED, budget.eval_episodes)
-    backends = prepare_backends(budget, layout, models or {})
+    with preparing_alone(out):
+        record_datasets(budget, layout, workers=max(2, workers))
+        for kitchen_layout in budget.layouts:
+            for view in budget.views:
+                check_held_out(layout.data(kitchen_layout, view), EVAL_SEED, budget.eval_episodes)
+        backends = prepare_backends(budget, layout, models or {})
     write_result(out / BACKENDS_FILE, {name: asdict(info) for name, info in backends.items()})
     todo = [c for c in chosen if (not layout.result(c).exists() or _stale(layout, c)) and not _unavailable(c, backends)]
     skipped = [c for c in chosen if _unavailable(c, backends)]
