@@ -193,6 +193,18 @@ def test_statistics_pool_episodes_and_report_the_spread_over_seeds():
     assert summarise([True, False], {0: [True, False]})["seed_std"] is None
 
 
+def test_per_task_figures_keep_the_training_seeds_they_pool():
+    records = [
+        cell_record(Cell("plain", None, "moved", "left", 25, seed), {"microwave": successes})
+        for seed, successes in ((0, [True, True]), (1, [False, False]), (2, [True, False]))
+    ]
+    microwave = aggregate(records)["plain"]["per_task"]["moved/25"]["microwave"]
+    assert microwave["seeds"] == [0, 1, 2]
+    assert microwave["seed_means"] == {0: 100.0, 1: 0.0, 2: 50.0}
+    assert microwave["seed_std"] == pytest.approx(50.0), "the sample spread of 100, 0 and 50 %"
+    assert microwave["mean"] == pytest.approx(50.0) and microwave["n_episodes"] == 6
+
+
 def test_report_tables_follow_the_paper_layout():
     budget = _budget(demos=(10, 25))
     records = [

@@ -45,36 +45,40 @@ def summarise(successes: list[bool], per_seed: dict[int, list[bool]]) -> dict:
 def aggregate(records: list[dict]) -> dict:
     """rows[row][column] and per-task figures, where a column is (layout, demos) pooled over views and seeds,
     and per_view[row][(layout, demos, view)][task] feeds the chart."""
-    pooled: dict = defaultdict(lambda: defaultdict(list))
+    # every figure keeps its episodes by training seed, so its seeds and seed spread are the cells' own
     seeds: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
-    per_task: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
-    per_view: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    per_task: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(lambda: defaultdict(list))))
+    per_view: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(lambda: defaultdict(list))))
     sensitivity: dict = defaultdict(lambda: defaultdict(list))
     for record in records:
         cell = record["cell"]
         parsed = Cell(**cell)
-        row, column = parsed.row, parsed.column
+        row, column, seed = parsed.row, parsed.column, cell["seed"]
         if record.get("positions"):
             sensitivity[row][column].append(record["positions"]["box_sensitivity"])
         for task, result in record["per_task"].items():
-            pooled[row][column] += result["successes"]
-            seeds[row][column][cell["seed"]] += result["successes"]
-            per_task[row][column][task] += result["successes"]
-            per_view[row][f"{column}/{cell['view']}"][task] += result["successes"]
+            seeds[row][column][seed] += result["successes"]
+            per_task[row][column][task][seed] += result["successes"]
+            per_view[row][f"{column}/{cell['view']}"][task][seed] += result["successes"]
     pairs = paired(records)
     rows = {}
-    for row, columns in pooled.items():
+    for row, columns in seeds.items():
         rows[row] = {
             "columns": {
-                c: summarise(s, seeds[row][c])
+                c: _summarise_seeds(by_seed)
                 | _mean_sensitivity(sensitivity[row][c])
                 | ({"paired": pairs[row][c]} if pairs[row][c] else {})
-                for c, s in columns.items()
+                for c, by_seed in columns.items()
             },
-            "per_task": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
-            "per_view": {c: {t: summarise(s, {0: s}) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
+            "per_task": {c: {t: _summarise_seeds(s) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
+            "per_view": {c: {t: _summarise_seeds(s) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
         }
     return rows
+
+
+def _summarise_seeds(per_seed: dict[int, list[bool]]) -> dict:
+    """`summarise` over the episodes of every seed pooled."""
+    return summarise([s for successes in per_seed.values() for s in successes], per_seed)
 
 
 def _mean_sensitivity(values: list[float]) -> dict:
