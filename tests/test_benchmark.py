@@ -185,12 +185,12 @@ def test_the_steps_rule_trains_every_cell_the_same_number_of_epochs():
 
 
 def test_statistics_pool_episodes_and_report_the_spread_over_seeds():
-    figures = summarise([True] * 6 + [False] * 4, {0: [True] * 4 + [False], 1: [True] * 2 + [False] * 3})
+    figures = summarise({0: [True] * 4 + [False], 1: [True] * 2 + [False] * 3})
     assert figures["mean"] == pytest.approx(60.0)
     assert figures["se"] == pytest.approx(100 * (0.6 * 0.4 / 10) ** 0.5)
     assert figures["seed_std"] == pytest.approx((2 * 20.0**2) ** 0.5)  # seeds at 80 % and 40 %
     assert figures["seed_means"] == {0: pytest.approx(80.0), 1: pytest.approx(40.0)}, "the chart's dots"
-    assert summarise([True, False], {0: [True, False]})["seed_std"] is None
+    assert summarise({0: [True, False]})["seed_std"] is None
 
 
 def test_per_task_figures_keep_the_training_seeds_they_pool():

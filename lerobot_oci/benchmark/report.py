@@ -24,8 +24,10 @@ PAPER = {  # Franka Kitchen, 5 tasks x 2 views, success % with (10, 25) demonstr
 TABLES = {"paper": "Table I: methods", "ablation": "Table II: ablations", "beyond": "Beyond the paper"}
 
 
-def summarise(successes: list[bool], per_seed: dict[int, list[bool]]) -> dict:
-    """Mean success (%), its binomial standard error over the pooled episodes, and the spread over seeds."""
+def summarise(per_seed: dict[int, list[bool]]) -> dict:
+    """Mean success (%), its binomial standard error over the episodes of every seed pooled, and the spread over
+    seeds."""
+    successes = [s for episodes in per_seed.values() for s in episodes]
     n = len(successes)
     p = sum(successes) / n
     seed_means = [100 * sum(s) / len(s) for s in per_seed.values()]
@@ -53,7 +55,7 @@ def aggregate(records: list[dict]) -> dict:
     for record in records:
         cell = record["cell"]
         parsed = Cell(**cell)
-        row, column, seed = parsed.row, parsed.column, cell["seed"]
+        row, column, seed = parsed.row, parsed.column, parsed.seed
         if record.get("positions"):
             sensitivity[row][column].append(record["positions"]["box_sensitivity"])
         for task, result in record["per_task"].items():
@@ -65,20 +67,15 @@ def aggregate(records: list[dict]) -> dict:
     for row, columns in seeds.items():
         rows[row] = {
             "columns": {
-                c: _summarise_seeds(by_seed)
+                c: summarise(by_seed)
                 | _mean_sensitivity(sensitivity[row][c])
                 | ({"paired": pairs[row][c]} if pairs[row][c] else {})
                 for c, by_seed in columns.items()
             },
-            "per_task": {c: {t: _summarise_seeds(s) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
-            "per_view": {c: {t: _summarise_seeds(s) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
+            "per_task": {c: {t: summarise(s) for t, s in tasks.items()} for c, tasks in per_task[row].items()},
+            "per_view": {c: {t: summarise(s) for t, s in tasks.items()} for c, tasks in per_view[row].items()},
         }
     return rows
-
-
-def _summarise_seeds(per_seed: dict[int, list[bool]]) -> dict:
-    """`summarise` over the episodes of every seed pooled."""
-    return summarise([s for successes in per_seed.values() for s in successes], per_seed)
 
 
 def _mean_sensitivity(values: list[float]) -> dict:
