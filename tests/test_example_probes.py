@@ -1,7 +1,8 @@
 """The example probes measure what they say: `probe_position_information.py` finds position information in the
 actions when it is there, and only then, and scores the demonstrator's box sensitivity; `probe_rollout_failures.py`
 sorts failures by how far the joint got; `probe_long_tasks.py` records the demonstrations with the remedy it is
-given, in the layout it is given."""
+given, in the layout it is given; `probe_offset_success.py` finds the offsets lerobot-eval's episodes start with
+and splits their outcomes by them."""
 
 from __future__ import annotations
 
@@ -161,3 +162,37 @@ def test_the_long_task_probe_records_and_evaluates_the_far_layout_at_its_own_noi
     assert recorded == [("kitchen-far-left", 0.10)]
     [cell] = plan(budget)
     assert "--env.layout_noise=0.1" in eval_command(cell, budget, tmp_path / "ckpt", tmp_path / "eval", "cpu")
+
+
+def test_the_offset_probe_draws_the_offsets_lerobot_eval_starts_its_episodes_with():
+    # lerobot-eval resets a task's vector env with seeds eval_seed + batch * n_envs + i; the probe must find the
+    # same kitchen offsets by resetting one env with eval_seed + episode.
+    from lerobot_oci.envs.kitchen.config import KitchenEnvConfig
+
+    probe = _example("probe_offset_success")
+    config = KitchenEnvConfig(task="microwave", split_tasks=True, camera_views="left", image_size=32, layout_noise=0.05)
+    vector = config.create_envs(n_envs=2)["microwave"][0]
+    try:
+        vector.reset(seed=[10_000_002, 10_000_003])
+        drawn = np.array([env.unwrapped.kitchen_offset[:2] for env in vector.envs])
+    finally:
+        vector.close()
+    offsets = probe.evaluation_offsets("microwave", 0.05, first_seed=10_000_000, episodes=4)
+    np.testing.assert_array_equal(offsets[2:], drawn)
+    assert np.abs(offsets).max() > 0.001  # the layout moved
+
+
+def test_the_offset_probe_splits_success_and_pairs_episodes_by_the_halves_it_is_given():
+    probe = _example("probe_offset_success")
+    far = {"microwave": np.array([False, False, True, True])}
+    # Seed 0 fails only the far starts, seed 1 every start: near 2 of 4, far 0 of 4.
+    row = {(0, "microwave", i): not far["microwave"][i] for i in range(4)} | {
+        (1, "microwave", i): False for i in range(4)
+    }
+    reference = {(0, "microwave", i): True for i in range(4)}  # one seed only, every start won
+    near_half = lambda task, i: not far[task][i]  # noqa: E731
+    assert probe.success_where(row, near_half) == (50.0, 25.0, 4)
+    assert probe.success_where(row, lambda task, i: far[task][i])[:1] == (0.0,)
+    # Paired only over the seed both ran: near 0 / 0, far 0 / 2 (sign test of 0 / 2: p = 0.5).
+    assert probe.paired_where(row, reference, near_half) == (0, 0, 1.0)
+    assert probe.paired_where(row, reference, lambda task, i: far[task][i]) == (0, 2, 0.5)

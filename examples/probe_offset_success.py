@@ -1,0 +1,171 @@
+"""Does an evaluation episode fail more often the farther the kitchen stands from where it stood on average?
+
+A policy that ignores where the kitchen is acts as if it stood at its training recording's mean offset, so its
+success should fall with the distance of an episode's offset from that mean; a policy that reads the boxes
+should hold up. This probe asks the benchmark's finished cells of one column that question: it draws each
+evaluation episode's kitchen offset by resetting the Kitchen env with the episode's seed (`lerobot-eval` gives
+episode i of every task the seed `eval_seed + i`), splits the episodes at the median distance from the training
+mean, and prints each row's success on the nearer and the farther half, pooled over tasks and training seeds,
+with the paired count against `--reference` in each half. `--png` draws success against distance, by quarter.
+
+    .venv/bin/python examples/probe_offset_success.py --out outputs/benchmark_standard \
+        --cells examples/results/benchmark_standard_cells --column moved/25
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_oci.benchmark.budgets import BUDGETS, LAYOUT_NOISE
+from lerobot_oci.benchmark.cells import Cell, training_episodes
+from lerobot_oci.benchmark.command import finished
+from lerobot_oci.benchmark.paired import sign_test
+from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.runner import Layout
+from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+
+QUARTERS = 4
+
+
+def evaluation_offsets(task: str, layout_noise: float, first_seed: int, episodes: int) -> np.ndarray:
+    """The kitchen's (x, y) offset, metres, in each of a task's evaluation episodes, as the env draws it."""
+    env = FrankaKitchenEnv(task=task, camera_views="left", image_size=32, layout_noise=layout_noise)
+    try:
+        offsets = []
+        for episode in range(episodes):
+            env.reset(seed=first_seed + episode)
+            offsets.append(env.kitchen_offset[:2].copy())
+        return np.array(offsets)
+    finally:
+        env.close()
+
+
+def training_mean_offset(layout: Layout, cell: Cell) -> np.ndarray:
+    """The mean (x, y) offset over the episodes the cell trained on (from the recording's own report)."""
+    recording = layout.data(cell.layout, cell.view) / "meta" / "kitchen_recording.json"
+    if not recording.exists():
+        raise SystemExit(f"{recording}: missing; give --out the benchmark folder that recorded the column's data")
+    offsets = {e["episode_index"]: e["kitchen_offset"][:2] for e in json.loads(recording.read_text())["episodes"]}
+    used = training_episodes(cell, BUDGETS["standard"])
+    return np.mean([offsets[e] for e in used], axis=0)
+
+
+Episode = tuple[int, str, int]
+"""An evaluation episode of a row: (training seed, task, index among the task's evaluation episodes)."""
+
+
+def episode_outcomes(records: list[dict], episodes: int) -> dict[str, dict[Episode, bool]]:
+    """Per row, the success of every evaluation episode of every training seed it ran."""
+    rows: dict[str, dict[Episode, bool]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        for task, figures in record["per_task"].items():
+            if len(figures["successes"]) != episodes:
+                raise SystemExit(
+                    f"{record['key']}: {task} has {len(figures['successes'])} evaluation episodes, not {episodes}"
+                )
+            for index, success in enumerate(figures["successes"]):
+                rows.setdefault(cell.row, {})[(cell.seed, task, index)] = bool(success)
+    return rows
+
+
+def success_where(outcomes: dict[Episode, bool], chosen) -> tuple[float, float, int]:
+    """Success % over the episodes `chosen(task, index)` keeps, its binomial standard error, and their number."""
+    kept = np.array([s for (_, task, index), s in outcomes.items() if chosen(task, index)], dtype=float)
+    p = kept.mean()
+    return 100 * p, 100 * float(np.sqrt(p * (1 - p) / len(kept))), len(kept)
+
+
+def paired_where(outcomes: dict[Episode, bool], reference: dict[Episode, bool], chosen) -> tuple[int, int, float]:
+    """Episodes only the row won / only the reference won, among those both ran that `chosen` keeps."""
+    both = [e for e in outcomes if e in reference and chosen(e[1], e[2])]
+    wins = sum(outcomes[e] and not reference[e] for e in both)
+    losses = sum(reference[e] and not outcomes[e] for e in both)
+    return wins, losses, sign_test(wins, losses)
+
+
+def draw(
+    rows: dict[str, dict[Episode, bool]], quarter: dict[str, np.ndarray], edges_cm: np.ndarray, column: str, path: Path
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    centres = (edges_cm[:-1] + edges_cm[1:]) / 2
+    for row, outcomes in rows.items():
+        by_quarter = [success_where(outcomes, lambda t, i, q=q: quarter[t][i] == q)[0] for q in range(QUARTERS)]
+        ax.plot(centres, by_quarter, marker="o", label=f"{row} ({len(outcomes)} episodes)")
+    ax.set_xlabel("distance of the episode's kitchen offset from the training mean (cm), by quarter")
+    ax.set_ylabel("success %")
+    ax.set_title(f"{column}: success against how far the kitchen stands from its mean")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, help="the benchmark folder that recorded the data")
+    parser.add_argument("--cells", type=Path, default=None, help="the finished cells' records (default OUT/cells)")
+    parser.add_argument("--column", default="moved/25", help="layout/demos")
+    parser.add_argument("--reference", default="plain", help="the row the others are paired against")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--png", type=Path, default=None, help="draw success against distance here")
+    args = parser.parse_args()
+    records = [
+        r for r in finished(BUDGETS["standard"], args.out, args.cells) if Cell(**r["cell"]).column == args.column
+    ]
+    if not records:
+        raise SystemExit(f"{args.cells or args.out / 'cells'}: no finished cell in column {args.column}")
+    cell = Cell(**records[0]["cell"])
+    if LAYOUT_NOISE[cell.layout] == 0:
+        raise SystemExit(f"column {args.column}: the kitchen does not move in the {cell.layout} layout")
+    first_seed, tasks = records[0]["eval_seed"], list(records[0]["per_task"])
+    episodes = len(records[0]["per_task"][tasks[0]]["successes"])
+    centre = training_mean_offset(Layout(args.out, args.cells), cell)
+    distances = {
+        task: 100
+        * np.linalg.norm(evaluation_offsets(task, LAYOUT_NOISE[cell.layout], first_seed, episodes) - centre, axis=1)
+        for task in tasks
+    }
+    pooled = np.concatenate(list(distances.values()))
+    median, edges = float(np.median(pooled)), np.quantile(pooled, np.linspace(0, 1, QUARTERS + 1))
+    # Quarter q holds the distances in [edges[q], edges[q + 1]); the largest falls in the last.
+    quarter = {t: np.minimum(np.searchsorted(edges, d, side="right") - 1, QUARTERS - 1) for t, d in distances.items()}
+    halves = {"near": lambda t, i: distances[t][i] <= median, "far": lambda t, i: distances[t][i] > median}
+    rows = episode_outcomes(records, episodes)
+    print(
+        f"{args.column}: {episodes} evaluation starts per task, the kitchen {pooled.min():.1f}-{pooled.max():.1f} cm "
+        f"from its training mean, median {median:.1f} cm\n"
+    )
+    print(f"| row | episodes | near half | far half | far - near | paired against {args.reference}: near / far |")
+    print("|---|---|---|---|---|---|")
+    result = {}
+    for row, outcomes in rows.items():
+        split = {half: success_where(outcomes, chosen) for half, chosen in halves.items()}
+        pairs = {}
+        if row != args.reference and args.reference in rows:
+            pairs = {half: paired_where(outcomes, rows[args.reference], chosen) for half, chosen in halves.items()}
+        paired_text = "; ".join(f"{w} / {lost} (p = {p:.2f})" for w, lost, p in pairs.values()) or "–"
+        (near, near_se, _), (far, far_se, _) = split["near"], split["far"]
+        print(
+            f"| {row} | {len(outcomes)} | {near:.1f} ± {near_se:.1f} | {far:.1f} ± {far_se:.1f} | {far - near:+.1f} "
+            f"| {paired_text} |"
+        )
+        result[row] = {"episodes": len(outcomes), "halves": split, "paired": pairs}
+    if args.png:
+        draw(rows, quarter, edges, args.column, args.png)
+    if args.json:
+        summary = {"column": args.column, "median_cm": median, "quarter_edges_cm": edges.tolist(), "rows": result}
+        args.json.write_text(json.dumps({**provenance(), **summary}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
