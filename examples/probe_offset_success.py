@@ -88,9 +88,7 @@ def paired_where(outcomes: dict[Episode, bool], reference: dict[Episode, bool], 
     return wins, losses, sign_test(wins, losses)
 
 
-def draw(
-    rows: dict[str, dict[Episode, bool]], quarter: dict[str, np.ndarray], edges_cm: np.ndarray, column: str, path: Path
-) -> None:
+def draw(by_quarter: dict[str, list[tuple[float, float, int]]], edges_cm: np.ndarray, column: str, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,9 +96,9 @@ def draw(
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     centres = (edges_cm[:-1] + edges_cm[1:]) / 2
-    for row, outcomes in rows.items():
-        by_quarter = [success_where(outcomes, lambda t, i, q=q: quarter[t][i] == q)[0] for q in range(QUARTERS)]
-        ax.plot(centres, by_quarter, marker="o", label=f"{row} ({len(outcomes)} episodes)")
+    for row, figures in by_quarter.items():
+        episodes = sum(n for _, _, n in figures)
+        ax.plot(centres, [success for success, _, _ in figures], marker="o", label=f"{row} ({episodes} episodes)")
     ax.set_xlabel("distance of the episode's kitchen offset from the training mean (cm), by quarter")
     ax.set_ylabel("success %")
     ax.set_title(f"{column}: success against how far the kitchen stands from its mean")
@@ -159,9 +157,10 @@ def main() -> None:
             f"| {row} | {len(outcomes)} | {near:.1f} ± {near_se:.1f} | {far:.1f} ± {far_se:.1f} | {far - near:+.1f} "
             f"| {paired_text} |"
         )
-        result[row] = {"episodes": len(outcomes), "halves": split, "paired": pairs}
+        quarters = [success_where(outcomes, lambda t, i, q=q: quarter[t][i] == q) for q in range(QUARTERS)]
+        result[row] = {"episodes": len(outcomes), "halves": split, "paired": pairs, "quarters": quarters}
     if args.png:
-        draw(rows, quarter, edges, args.column, args.png)
+        draw({row: figures["quarters"] for row, figures in result.items()}, edges, args.column, args.png)
     if args.json:
         summary = {"column": args.column, "median_cm": median, "quarter_edges_cm": edges.tolist(), "rows": result}
         args.json.write_text(json.dumps({**provenance(), **summary}, indent=1))
