@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_oci.annotations import AnnotationStore
 from lerobot_oci.benchmark.budgets import BUDGETS, LAYOUT_NOISE
 from lerobot_oci.benchmark.cells import Cell, training_episodes
 from lerobot_oci.benchmark.command import finished
@@ -27,31 +28,55 @@ from lerobot_oci.benchmark.paired import sign_test
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.runner import Layout
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+from lerobot_oci.envs.kitchen.tasks import TASKS
+from lerobot_oci.mllm import MLLMConfig, make_backend
 
 QUARTERS = 4
 
 
-def evaluation_offsets(task: str, layout_noise: float, first_seed: int, episodes: int) -> np.ndarray:
-    """The kitchen's (x, y) offset, metres, in each of a task's evaluation episodes, as the env draws it."""
-    env = FrankaKitchenEnv(task=task, camera_views="left", image_size=32, layout_noise=layout_noise)
+def evaluation_starts(task: str, layout_noise: float, first_seed: int, episodes: int, image_size: int) -> list:
+    """Each of a task's evaluation episodes' kitchen (x, y) offset, metres, and first left-view frame, as the env
+    draws them."""
+    env = FrankaKitchenEnv(task=task, camera_views="left", image_size=image_size, layout_noise=layout_noise)
     try:
-        offsets = []
+        starts = []
         for episode in range(episodes):
-            env.reset(seed=first_seed + episode)
-            offsets.append(env.kitchen_offset[:2].copy())
-        return np.array(offsets)
+            observation, _ = env.reset(seed=first_seed + episode)
+            starts.append((env.kitchen_offset[:2].copy(), observation["pixels"]))
+        return starts
     finally:
         env.close()
 
 
-def training_mean_offset(layout: Layout, cell: Cell) -> np.ndarray:
-    """The mean (x, y) offset over the episodes the cell trained on (from the recording's own report)."""
+def direction_words(augmented) -> tuple[str, ...]:
+    return tuple(grounded.direction for grounded in augmented.objects)
+
+
+def trained_episodes(layout: Layout, cell: Cell) -> dict[int, dict]:
+    """The recording's own report of each episode the cell trained on (task, instruction, kitchen offset)."""
     recording = layout.data(cell.layout, cell.view) / "meta" / "kitchen_recording.json"
     if not recording.exists():
         raise SystemExit(f"{recording}: missing; give --out the benchmark folder that recorded the column's data")
-    offsets = {e["episode_index"]: e["kitchen_offset"][:2] for e in json.loads(recording.read_text())["episodes"]}
-    used = training_episodes(cell, BUDGETS["standard"])
-    return np.mean([offsets[e] for e in used], axis=0)
+    episodes = {e["episode_index"]: e for e in json.loads(recording.read_text())["episodes"]}
+    return {e: episodes[e] for e in training_episodes(cell, BUDGETS["standard"])}
+
+
+def words_changed(starts: list, task: str, layout: Layout, cell: Cell, backend) -> list[bool]:
+    """Per evaluation start, whether the MLLM's direction words for the task's objects differ from every word
+    set it gave the cell's training episodes of that task (an instruction the policy never trained on)."""
+    store = AnnotationStore.load(layout.data(cell.layout, cell.view), backend.config)
+    trained = {
+        direction_words(store.get(e, record["instruction"]))
+        for e, record in trained_episodes(layout, cell).items()
+        if record["task"] == task
+    }
+    instruction = TASKS[task].instruction
+    return [direction_words(backend.augment(frames, instruction)) not in trained for _, frames in starts]
+
+
+def training_mean_offset(layout: Layout, cell: Cell) -> np.ndarray:
+    """The mean (x, y) offset over the episodes the cell trained on."""
+    return np.mean([e["kitchen_offset"][:2] for e in trained_episodes(layout, cell).values()], axis=0)
 
 
 Episode = tuple[int, str, int]
@@ -116,6 +141,7 @@ def main() -> None:
     parser.add_argument("--reference", default="plain", help="the row the others are paired against")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     parser.add_argument("--png", type=Path, default=None, help="draw success against distance here")
+    parser.add_argument("--words", default=None, help="an MLLM backend (tiny): count starts with new direction words")
     args = parser.parse_args()
     records = [
         r for r in finished(BUDGETS["standard"], args.out, args.cells) if Cell(**r["cell"]).column == args.column
@@ -127,12 +153,13 @@ def main() -> None:
         raise SystemExit(f"column {args.column}: the kitchen does not move in the {cell.layout} layout")
     first_seed, tasks = records[0]["eval_seed"], list(records[0]["per_task"])
     episodes = len(records[0]["per_task"][tasks[0]]["successes"])
-    centre = training_mean_offset(Layout(args.out, args.cells), cell)
-    distances = {
-        task: 100
-        * np.linalg.norm(evaluation_offsets(task, LAYOUT_NOISE[cell.layout], first_seed, episodes) - centre, axis=1)
-        for task in tasks
+    layout = Layout(args.out, args.cells)
+    centre = training_mean_offset(layout, cell)
+    budget = BUDGETS["standard"]
+    starts = {
+        t: evaluation_starts(t, LAYOUT_NOISE[cell.layout], first_seed, episodes, budget.image_size) for t in tasks
     }
+    distances = {t: 100 * np.linalg.norm([offset for offset, _ in s] - centre, axis=1) for t, s in starts.items()}
     pooled = np.concatenate(list(distances.values()))
     median, edges = float(np.median(pooled)), np.quantile(pooled, np.linspace(0, 1, QUARTERS + 1))
     # Quarter q holds the distances in [edges[q], edges[q + 1]); the largest falls in the last.
@@ -159,10 +186,20 @@ def main() -> None:
         )
         quarters = [success_where(outcomes, lambda t, i, q=q: quarter[t][i] == q) for q in range(QUARTERS)]
         result[row] = {"episodes": len(outcomes), "halves": split, "paired": pairs, "quarters": quarters}
+    words = {}
+    if args.words:
+        backend = make_backend(MLLMConfig(backend=args.words))
+        changed = {t: words_changed(starts[t], t, layout, cell, backend) for t in tasks}
+        for half, chosen in halves.items():
+            words[half] = sum(changed[t][i] for t in tasks for i in range(episodes) if chosen(t, i))
+        words["farthest_quarter"] = sum(changed[t][i] for t in tasks for i in range(episodes) if quarter[t][i] == 3)
+        words["per_task"] = {t: int(sum(c)) for t, c in changed.items()}
+        print(f"\nevaluation starts whose '{args.words}' direction words no training episode of the task had: {words}")
     if args.png:
         draw({row: figures["quarters"] for row, figures in result.items()}, edges, args.column, args.png)
     if args.json:
         summary = {"column": args.column, "median_cm": median, "quarter_edges_cm": edges.tolist(), "rows": result}
+        summary["starts_with_unseen_words"] = words
         args.json.write_text(json.dumps({**provenance(), **summary}, indent=1))
 
 

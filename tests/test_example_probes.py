@@ -177,8 +177,10 @@ def test_the_offset_probe_draws_the_offsets_lerobot_eval_starts_its_episodes_wit
         drawn = np.array([env.unwrapped.kitchen_offset[:2] for env in vector.envs])
     finally:
         vector.close()
-    offsets = probe.evaluation_offsets("microwave", 0.05, first_seed=10_000_000, episodes=4)
+    starts = probe.evaluation_starts("microwave", 0.05, first_seed=10_000_000, episodes=4, image_size=32)
+    offsets = np.array([offset for offset, _ in starts])
     np.testing.assert_array_equal(offsets[2:], drawn)
+    assert starts[0][1]["left"].shape == (32, 32, 3)  # the first frame the MLLM is asked about
     assert np.abs(offsets).max() > 0.001  # the layout moved
 
 
