@@ -24,9 +24,11 @@ from lerobot_oci.annotations import AnnotationStore
 from lerobot_oci.benchmark.budgets import BUDGETS, LAYOUT_NOISE
 from lerobot_oci.benchmark.cells import Cell, training_episodes
 from lerobot_oci.benchmark.command import finished
-from lerobot_oci.benchmark.paired import sign_test
+from lerobot_oci.benchmark.paired import episode_outcomes, sign_test, wins_and_losses
 from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.report import summarise
 from lerobot_oci.benchmark.runner import Layout
+from lerobot_oci.data.record_kitchen import RECORDING_FILE
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.mllm import MLLMConfig, make_backend
@@ -54,62 +56,38 @@ def direction_words(augmented) -> tuple[str, ...]:
 
 def trained_episodes(layout: Layout, cell: Cell) -> dict[int, dict]:
     """The recording's own report of each episode the cell trained on (task, instruction, kitchen offset)."""
-    recording = layout.data(cell.layout, cell.view) / "meta" / "kitchen_recording.json"
+    recording = layout.data(cell.layout, cell.view) / RECORDING_FILE
     if not recording.exists():
         raise SystemExit(f"{recording}: missing; give --out the benchmark folder that recorded the column's data")
     episodes = {e["episode_index"]: e for e in json.loads(recording.read_text())["episodes"]}
     return {e: episodes[e] for e in training_episodes(cell, BUDGETS["standard"])}
 
 
-def words_changed(starts: list, task: str, layout: Layout, cell: Cell, backend) -> list[bool]:
+def words_changed(starts: list, task: str, trained: dict[int, dict], store: AnnotationStore, backend) -> list[bool]:
     """Per evaluation start, whether the MLLM's direction words for the task's objects differ from every word
-    set it gave the cell's training episodes of that task (an instruction the policy never trained on)."""
-    store = AnnotationStore.load(layout.data(cell.layout, cell.view), backend.config)
-    trained = {
-        direction_words(store.get(e, record["instruction"]))
-        for e, record in trained_episodes(layout, cell).items()
-        if record["task"] == task
+    set it gave the training episodes (`trained`, annotated in `store`) of that task: an instruction the policy
+    never trained on."""
+    seen = {
+        direction_words(store.get(e, record["instruction"])) for e, record in trained.items() if record["task"] == task
     }
     instruction = TASKS[task].instruction
-    return [direction_words(backend.augment(frames, instruction)) not in trained for _, frames in starts]
+    return [direction_words(backend.augment(frames, instruction)) not in seen for _, frames in starts]
 
 
-def training_mean_offset(layout: Layout, cell: Cell) -> np.ndarray:
-    """The mean (x, y) offset over the episodes the cell trained on."""
-    return np.mean([e["kitchen_offset"][:2] for e in trained_episodes(layout, cell).values()], axis=0)
+def success_where(outcomes: dict, chosen) -> tuple[float, float, int]:
+    """Success % over the episodes `chosen(task, index)` keeps, its binomial standard error, and their number
+    (`outcomes` keyed as `paired.episode_outcomes` keys them: view, seed, evaluation seed, task, index)."""
+    per_seed: dict[int, list[bool]] = {}
+    for (_, seed, _, task, index), success in outcomes.items():
+        if chosen(task, index):
+            per_seed.setdefault(seed, []).append(success)
+    figures = summarise(per_seed)
+    return figures["mean"], figures["se"], figures["n_episodes"]
 
 
-Episode = tuple[int, str, int]
-"""An evaluation episode of a row: (training seed, task, index among the task's evaluation episodes)."""
-
-
-def episode_outcomes(records: list[dict], episodes: int) -> dict[str, dict[Episode, bool]]:
-    """Per row, the success of every evaluation episode of every training seed it ran."""
-    rows: dict[str, dict[Episode, bool]] = {}
-    for record in records:
-        cell = Cell(**record["cell"])
-        for task, figures in record["per_task"].items():
-            if len(figures["successes"]) != episodes:
-                raise SystemExit(
-                    f"{record['key']}: {task} has {len(figures['successes'])} evaluation episodes, not {episodes}"
-                )
-            for index, success in enumerate(figures["successes"]):
-                rows.setdefault(cell.row, {})[(cell.seed, task, index)] = bool(success)
-    return rows
-
-
-def success_where(outcomes: dict[Episode, bool], chosen) -> tuple[float, float, int]:
-    """Success % over the episodes `chosen(task, index)` keeps, its binomial standard error, and their number."""
-    kept = np.array([s for (_, task, index), s in outcomes.items() if chosen(task, index)], dtype=float)
-    p = kept.mean()
-    return 100 * p, 100 * float(np.sqrt(p * (1 - p) / len(kept))), len(kept)
-
-
-def paired_where(outcomes: dict[Episode, bool], reference: dict[Episode, bool], chosen) -> tuple[int, int, float]:
+def paired_where(outcomes: dict, reference: dict, chosen) -> tuple[int, int, float]:
     """Episodes only the row won / only the reference won, among those both ran that `chosen` keeps."""
-    both = [e for e in outcomes if e in reference and chosen(e[1], e[2])]
-    wins = sum(outcomes[e] and not reference[e] for e in both)
-    losses = sum(reference[e] and not outcomes[e] for e in both)
+    wins, losses = wins_and_losses(outcomes, reference, [e for e in outcomes if e in reference and chosen(*e[3:])])
     return wins, losses, sign_test(wins, losses)
 
 
@@ -153,8 +131,15 @@ def main() -> None:
         raise SystemExit(f"column {args.column}: the kitchen does not move in the {cell.layout} layout")
     first_seed, tasks = records[0]["eval_seed"], list(records[0]["per_task"])
     episodes = len(records[0]["per_task"][tasks[0]]["successes"])
+    for record in records:  # each task's outcome i is matched with the i-th start below
+        for task, figures in record["per_task"].items():
+            if len(figures["successes"]) != episodes:
+                raise SystemExit(
+                    f"{record['key']}: {task} has {len(figures['successes'])} evaluation episodes, not {episodes}"
+                )
     layout = Layout(args.out, args.cells)
-    centre = training_mean_offset(layout, cell)
+    trained = trained_episodes(layout, cell)
+    centre = np.mean([e["kitchen_offset"][:2] for e in trained.values()], axis=0)
     budget = BUDGETS["standard"]
     starts = {
         t: evaluation_starts(t, LAYOUT_NOISE[cell.layout], first_seed, episodes, budget.image_size) for t in tasks
@@ -165,7 +150,7 @@ def main() -> None:
     # Quarter q holds the distances in [edges[q], edges[q + 1]); the largest falls in the last.
     quarter = {t: np.minimum(np.searchsorted(edges, d, side="right") - 1, QUARTERS - 1) for t, d in distances.items()}
     halves = {"near": lambda t, i: distances[t][i] <= median, "far": lambda t, i: distances[t][i] > median}
-    rows = episode_outcomes(records, episodes)
+    rows = {row: columns[args.column] for row, columns in episode_outcomes(records).items()}
     print(
         f"{args.column}: {episodes} evaluation starts per task, the kitchen {pooled.min():.1f}-{pooled.max():.1f} cm "
         f"from its training mean, median {median:.1f} cm\n"
@@ -189,10 +174,13 @@ def main() -> None:
     words = {}
     if args.words:
         backend = make_backend(MLLMConfig(backend=args.words))
-        changed = {t: words_changed(starts[t], t, layout, cell, backend) for t in tasks}
+        store = AnnotationStore.load(layout.data(cell.layout, cell.view), backend.config)
+        changed = {t: words_changed(starts[t], t, trained, store, backend) for t in tasks}
         for half, chosen in halves.items():
             words[half] = sum(changed[t][i] for t in tasks for i in range(episodes) if chosen(t, i))
-        words["farthest_quarter"] = sum(changed[t][i] for t in tasks for i in range(episodes) if quarter[t][i] == 3)
+        words["farthest_quarter"] = sum(
+            changed[t][i] for t in tasks for i in range(episodes) if quarter[t][i] == QUARTERS - 1
+        )
         words["per_task"] = {t: int(sum(c)) for t, c in changed.items()}
         print(f"\nevaluation starts whose '{args.words}' direction words no training episode of the task had: {words}")
     if args.png:

@@ -187,11 +187,12 @@ def test_the_offset_probe_draws_the_offsets_lerobot_eval_starts_its_episodes_wit
 def test_the_offset_probe_splits_success_and_pairs_episodes_by_the_halves_it_is_given():
     probe = _example("probe_offset_success")
     far = {"microwave": np.array([False, False, True, True])}
-    # Seed 0 fails only the far starts, seed 1 every start: near 2 of 4, far 0 of 4.
-    row = {(0, "microwave", i): not far["microwave"][i] for i in range(4)} | {
-        (1, "microwave", i): False for i in range(4)
+    # Seed 0 fails only the far starts, seed 1 every start: near 2 of 4, far 0 of 4. Keys as the benchmark's
+    # paired outcomes: (view, training seed, evaluation seed, task, index).
+    row = {("left", 0, 10**7, "microwave", i): not far["microwave"][i] for i in range(4)} | {
+        ("left", 1, 10**7, "microwave", i): False for i in range(4)
     }
-    reference = {(0, "microwave", i): True for i in range(4)}  # one seed only, every start won
+    reference = {("left", 0, 10**7, "microwave", i): True for i in range(4)}  # one seed only, every start won
     near_half = lambda task, i: not far[task][i]  # noqa: E731
     assert probe.success_where(row, near_half) == (50.0, 25.0, 4)
     assert probe.success_where(row, lambda task, i: far[task][i])[:1] == (0.0,)

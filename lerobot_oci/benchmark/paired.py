@@ -22,7 +22,7 @@ def sign_test(wins: int, losses: int) -> float:
     return min(1.0, 2 * tail)
 
 
-def _outcomes(records: list[dict]) -> dict:
+def episode_outcomes(records: list[dict]) -> dict:
     """outcomes[row][column][(view, seed, eval_seed, task, episode)]: whether that episode succeeded."""
     outcomes: dict = defaultdict(lambda: defaultdict(dict))
     for record in records:
@@ -34,11 +34,16 @@ def _outcomes(records: list[dict]) -> dict:
     return outcomes
 
 
+def wins_and_losses(mine: dict, theirs: dict, episodes) -> tuple[int, int]:
+    """Of `episodes` (keys of both outcome tables), how many only `mine` succeeded on, and only `theirs`."""
+    return sum(mine[k] and not theirs[k] for k in episodes), sum(theirs[k] and not mine[k] for k in episodes)
+
+
 def paired(records: list[dict]) -> dict:
     """paired[row][column][reference]: `wins` (episodes only `row` succeeded on), `losses` (only the reference),
     `pairs` (episodes both ran: same view, training seed, evaluation seed, task and index) and the sign test's
     `p`, for each reference in `REFERENCES` that ran in that column and is not `row` or a reference before it."""
-    outcomes = _outcomes(records)
+    outcomes = episode_outcomes(records)
     result: dict = defaultdict(lambda: defaultdict(dict))
     for row, columns in outcomes.items():
         for column, episodes in columns.items():
@@ -50,8 +55,7 @@ def paired(records: list[dict]) -> dict:
                 shared = episodes.keys() & theirs.keys()
                 if not shared:  # e.g. the reference has other training seeds there so far
                     continue
-                wins = sum(episodes[k] and not theirs[k] for k in shared)
-                losses = sum(theirs[k] and not episodes[k] for k in shared)
+                wins, losses = wins_and_losses(episodes, theirs, shared)
                 result[row][column][reference] = {
                     "wins": wins,
                     "losses": losses,
