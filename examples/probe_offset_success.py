@@ -28,7 +28,7 @@ from lerobot_oci.benchmark.paired import episode_outcomes, sign_test, wins_and_l
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.report import summarise
 from lerobot_oci.benchmark.runner import Layout
-from lerobot_oci.data.record_kitchen import RECORDING_FILE
+from lerobot_oci.data.record_kitchen import recorded_episodes
 from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.mllm import MLLMConfig, make_backend
@@ -56,10 +56,10 @@ def direction_words(augmented) -> tuple[str, ...]:
 
 def trained_episodes(layout: Layout, cell: Cell) -> dict[int, dict]:
     """The recording's own report of each episode the cell trained on (task, instruction, kitchen offset)."""
-    recording = layout.data(cell.layout, cell.view) / RECORDING_FILE
-    if not recording.exists():
-        raise SystemExit(f"{recording}: missing; give --out the benchmark folder that recorded the column's data")
-    episodes = {e["episode_index"]: e for e in json.loads(recording.read_text())["episodes"]}
+    try:
+        episodes = recorded_episodes(layout.data(cell.layout, cell.view))
+    except FileNotFoundError as error:
+        raise SystemExit(f"{error}; give --out the benchmark folder that recorded the column's data") from None
     return {e: episodes[e] for e in training_episodes(cell, BUDGETS["standard"])}
 
 

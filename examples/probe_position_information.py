@@ -2,7 +2,7 @@
 
 Behaviour cloning can only learn to use the boxes in the instruction if knowing where the kitchen is helps to
 predict the demonstrator's action. Per task, on a recorded Kitchen dataset, this fits the action from
-(state, step) and from (state, step, the true kitchen offset of `meta/kitchen_recording.json`) with the same
+(state, step) and from (state, step, the true kitchen offset the recorder stored) with the same
 regressor, cross-validated over whole episodes (5 folds), and prints the held-out R^2 of both, over all steps
 and over the approach (the first 10 steps, where the arm aims at the handle). The gap is an upper bound on
 what any position source (the `sim` oracle, the `tiny` MLLM's boxes) can add to the training loss; the
@@ -36,6 +36,7 @@ from sklearn.model_selection import GroupKFold
 
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, action_spread
+from lerobot_oci.data.record_kitchen import recorded_episodes
 from lerobot_oci.envs.kitchen.tasks import TASKS
 
 
@@ -46,11 +47,10 @@ def load_frames(root: Path) -> tuple[pd.DataFrame, dict[int, dict]]:
     if not files:
         raise SystemExit(f"{root}: no data/chunk-*/file-*.parquet; give a dataset made by lerobot-oci record-kitchen")
     frames = pd.concat([pd.read_parquet(file, columns=columns) for file in files], ignore_index=True)
-    recording = root / "meta" / "kitchen_recording.json"
-    if not recording.exists():
-        raise SystemExit(f"{recording}: missing; only datasets made by lerobot-oci record-kitchen store the offsets")
-    episodes = {e["episode_index"]: e for e in json.loads(recording.read_text())["episodes"]}
-    return frames, episodes
+    try:
+        return frames, recorded_episodes(root)
+    except FileNotFoundError as error:
+        raise SystemExit(f"{error}, with the offsets this probe needs") from None
 
 
 STEP_GROUPS = ((0, 1), (1, 3), (3, APPROACH_STEPS))

@@ -199,3 +199,32 @@ def test_the_offset_probe_splits_success_and_pairs_episodes_by_the_halves_it_is_
     # Paired only over the seed both ran: near 0 / 0, far 0 / 2 (sign test of 0 / 2: p = 0.5).
     assert probe.paired_where(row, reference, near_half) == (0, 0, 1.0)
     assert probe.paired_where(row, reference, lambda task, i: far[task][i]) == (0, 2, 0.5)
+
+
+def test_the_offset_probe_counts_a_start_as_new_only_when_no_training_episode_of_its_task_had_its_words():
+    from lerobot_oci.instruction import AugmentedInstruction, GroundedObject
+
+    probe = _example("probe_offset_success")
+    instruction = "open the microwave"
+
+    def augmented(direction: str) -> AugmentedInstruction:
+        grounded = GroundedObject("microwave", (0.1, 0.1, 0.2, 0.2), direction)
+        return AugmentedInstruction(instruction, [grounded], robot_box=(0.4, 0.4, 0.6, 0.6))
+
+    # Training episodes 0-1 are the microwave's ("left", "top"), episode 2 another task's ("right").
+    trained = {
+        e: {"task": task, "instruction": instruction} for e, task in enumerate(["microwave"] * 2 + ["slide_cabinet"])
+    }
+    annotated = {0: "left", 1: "top", 2: "right"}
+
+    class Store:  # the annotation store's lookup: episode -> what the MLLM said of its first frame
+        def get(self, episode, _instruction):
+            return augmented(annotated[episode])
+
+    class Backend:  # each evaluation start's frames carry the direction the MLLM would say for them
+        def augment(self, frames, _instruction):
+            return augmented(frames)
+
+    starts = [(None, "left"), (None, "right"), (None, "bottom")]
+    # "left" was seen for the microwave; "right" only for another task; "bottom" never.
+    assert probe.words_changed(starts, "microwave", trained, Store(), Backend()) == [False, True, True]

@@ -18,7 +18,7 @@ from conftest import tiny_train_args
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_oci.annotations import ANNOTATIONS_DIR
-from lerobot_oci.data.record_kitchen import RECORDING_FILE, record_kitchen
+from lerobot_oci.data.record_kitchen import RECORDING_FILE, record_kitchen, recorded_episodes
 from lerobot_oci.envs.kitchen.state import KitchenSceneState, read_first_environment_states
 from lerobot_oci.envs.kitchen.tasks import TASKS
 from lerobot_oci.instruction import ROBOT_NAME, AugmentedInstruction
@@ -57,6 +57,17 @@ def test_recording_keeps_seeds_and_first_frame_boxes(kitchen_demos):
             assert set(boxes) == {TASKS[episode["task"]].object_name, ROBOT_NAME}
             assert all(0 <= v <= 1 for box in boxes.values() for v in box)
     assert recording["kept"] == dict.fromkeys(TASK_NAMES, 2)
+
+
+def test_the_recorded_episodes_are_keyed_by_their_dataset_index_and_a_foreign_dataset_is_named(kitchen_demos, tmp_path):
+    episodes = recorded_episodes(kitchen_demos)
+    dataset = LeRobotDataset("local/kitchen", root=kitchen_demos)
+    # Episode e of the report is episode e of the dataset: the same task as LeRobot's own episode metadata says.
+    assert sorted(episodes) == list(range(dataset.meta.total_episodes))
+    for index, record in episodes.items():
+        assert dataset.meta.episodes[index]["tasks"] == [record["instruction"]]
+    with pytest.raises(FileNotFoundError, match=r"kitchen_recording.json: missing; only datasets made by lerobot-oci"):
+        recorded_episodes(tmp_path)
 
 
 def test_recording_refuses_bad_input_before_writing(tmp_path):

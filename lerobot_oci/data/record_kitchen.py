@@ -262,6 +262,15 @@ def record_kitchen(
     return report
 
 
+def recorded_episodes(root: Path) -> dict[int, dict]:
+    """The recorder's report of each episode of the dataset at `root` (task, instruction, seed, kitchen offset,
+    first boxes), keyed by episode index. Only datasets this recorder made have one; others get a one-line error."""
+    path = root / RECORDING_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: missing; only datasets made by lerobot-oci record-kitchen carry it")
+    return {e["episode_index"]: e for e in json.loads(path.read_text())["episodes"]}
+
+
 def _exit_on_sigterm(signum: int, frame) -> None:
     raise SystemExit(128 + signum)
 
