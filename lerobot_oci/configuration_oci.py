@@ -92,8 +92,9 @@ class OCIConfig(PreTrainedConfig):
         loss: `mse` or `l1` over the normalised actions.
         approach_loss_weight: beyond the paper: weigh the loss of every frame in an episode's first
             `approach_seconds` by this (1 = the paper's uniform loss). There the arm aims at a handle it has not
-            reached, the one phase in which the object's position says more than the state (README, "Why the
-            positions barely reach the action"). Training frames need LeRobot's `timestamp`.
+            reached, the one phase in which the object's position says more than the state
+            (examples/results/benchmark_standard_notes.md, "Why the positions barely reach the action").
+            Training frames need LeRobot's `timestamp`.
         approach_seconds: where the approach ends, in seconds of episode time (0.8: Kitchen's first 10 frames
             at 12 fps).
     """

@@ -137,7 +137,8 @@ def test_a_variants_train_command_gives_the_policy_its_name_says(variant, backen
 
 
 def test_every_standard_cell_predicts_ensembled_ten_step_chunks():
-    """The standard recipe (README, "The long tasks on their own"): every row, baseline and ablations alike."""
+    """The standard recipe (the standard budget's notes, "The long tasks on their own"): every row, baseline and
+    ablations alike."""
     import draccus
     from lerobot.configs.train import TrainPipelineConfig
 

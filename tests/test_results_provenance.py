@@ -29,3 +29,32 @@ def test_a_committed_result_names_its_commit_versions_and_command(path):
 
 def test_the_results_folder_is_not_empty():
     assert len(FILES) >= 5
+
+
+README = Path(__file__).parents[1] / "README.md"
+
+
+def _table_after(text: str, title: str) -> list[str]:
+    """The rows of the first Markdown table after the line that is `title` (a `###` heading or a bold line)."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.strip("#* ") == title)
+    rows = []
+    for line in lines[start + 1 :]:
+        if line.startswith("|"):
+            rows.append(line)
+        elif rows:  # the table ended
+            break
+    return rows
+
+
+@pytest.mark.parametrize("title", ["Table I: methods", "Table II: ablations", "Beyond the paper"])
+def test_the_readme_shows_the_committed_standard_report_s_tables(title):
+    """The README's standard tables are copies of the report's: remaking the report without copying them fails."""
+    readme = README.read_text()
+    readme_section = readme[readme.index("### Results: the standard budget") :]
+    report = (RESULTS / "benchmark_standard.md").read_text()
+    expected = _table_after(report, title)
+    assert len(expected) > 2, f"the report has no {title!r} table"
+    assert _table_after(readme_section, title) == expected, (
+        f"README's {title!r} differs from examples/results/benchmark_standard.md: copy the report's table"
+    )

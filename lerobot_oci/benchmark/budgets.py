@@ -134,7 +134,8 @@ BUDGETS = {
         eval_episodes=20,
         # Every row predicts 10-step chunks with temporal ensembling: in five-task plain fixed/25 cells the single-step
         # head reached 49 % (microwave 10 %), chunks 76 and 63 % in two seeds (95 and 60 %); the errors that compound
-        # along the long tasks' arcs are what the averaged chunks repair (README, "The long tasks on their own").
+        # along the long tasks' arcs are what the averaged chunks repair (examples/results/benchmark_standard_notes.md,
+        # "The long tasks on their own").
         train_flags=ACTION_CHUNKS,
         # No --policy.use_amp: bf16 autocast pays only on CPUs with native bf16 (AMX); on one without it a step
         # was 2.5x slower (1379 vs 547 ms), and fp32 computes the same numbers on every machine a cell may run on.
