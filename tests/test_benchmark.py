@@ -144,10 +144,15 @@ def test_every_standard_cell_predicts_ensembled_ten_step_chunks():
 
     from lerobot_oci.benchmark.cells import train_command
 
+    # The policy's config comes from its own flags alone, so parsing one command per distinct set of them covers
+    # every cell (draccus takes about half a second a parse, reading every config's docstrings).
+    commands = {}
     for cell in plan(BUDGETS["standard"]):
         command = train_command(cell, BUDGETS["standard"], Path("/data"), Path("/out"), "cpu", 10, 500)
+        commands.setdefault(tuple(arg for arg in command if arg.startswith("--policy.")), (cell.key, command))
+    for key, command in commands.values():
         policy = draccus.parse(TrainPipelineConfig, args=command[1:]).policy
-        assert (policy.chunk_size, policy.n_action_steps, policy.temporal_ensemble_coeff) == (10, 1, 0.01), cell.key
+        assert (policy.chunk_size, policy.n_action_steps, policy.temporal_ensemble_coeff) == (10, 1, 0.01), key
 
 
 def test_a_record_names_its_command_as_a_person_would_type_it_again():
