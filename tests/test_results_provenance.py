@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 RESULTS = Path(__file__).parents[1] / "examples" / "results"
+README = Path(__file__).parents[1] / "README.md"
 FILES = sorted(RESULTS.rglob("*.json"))
 
 
@@ -31,13 +32,11 @@ def test_the_results_folder_is_not_empty():
     assert len(FILES) >= 5
 
 
-README = Path(__file__).parents[1] / "README.md"
-
-
 def _table_after(text: str, title: str) -> list[str]:
     """The rows of the first Markdown table after the line that is `title` (a `###` heading or a bold line)."""
     lines = text.splitlines()
-    start = next(i for i, line in enumerate(lines) if line.strip("#* ") == title)
+    start = next((i for i, line in enumerate(lines) if line.strip("#* ") == title), None)
+    assert start is not None, f"no line {title!r}"
     rows = []
     for line in lines[start + 1 :]:
         if line.startswith("|"):
