@@ -2,7 +2,7 @@
 actions when it is there, and only then, and scores the demonstrator's box sensitivity; `probe_rollout_failures.py`
 sorts failures by how far the joint got; `probe_long_tasks.py` records the demonstrations with the remedy it is
 given, in the layout it is given; `probe_offset_success.py` finds the offsets lerobot-eval's episodes start with
-and splits their outcomes by them."""
+and splits their outcomes by them; `report_probes.py` reports probe cells together only when they compare."""
 
 from __future__ import annotations
 
@@ -228,3 +228,35 @@ def test_the_offset_probe_counts_a_start_as_new_only_when_no_training_episode_of
     starts = [(None, "left"), (None, "right"), (None, "bottom")]
     # "left" was seen for the microwave; "right" only for another task; "bottom" never.
     assert probe.words_changed(starts, "microwave", trained, Store(), Backend()) == [False, True, True]
+
+
+FAR_RECORDS = sorted((EXAMPLES / "results" / "probe_long_tasks").glob("*_far5-seed[01].json"))
+
+
+def test_the_probe_report_pools_the_seeds_and_pairs_oci_with_plain_episode_by_episode(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))  # the report reads each record's settings with the probe's parser
+    out = _example("report_probes").main(["--out", str(tmp_path), *map(str, FAR_RECORDS)])
+    records = {(r["cell"]["variant"], r["cell"]["seed"]): r for r in map(json.loads, map(Path.read_text, FAR_RECORDS))}
+    assert len(records) == 4, "seeds 0 and 1 of both rows"
+
+    def outcomes(variant: str) -> list[bool]:
+        tasks = [task for seed in (0, 1) for task in records[variant, seed]["per_task"].values()]
+        return [ok for task in tasks for ok in task["successes"]]
+
+    oci, plain = outcomes("oci"), outcomes("plain")
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert rows["plain"]["columns"]["far/25"]["mean"] == pytest.approx(100 * sum(plain) / len(plain))
+    assert rows["oci[tiny]"]["columns"]["far/25"]["seeds"] == [0, 1]
+    won = sum(o and not p for o, p in zip(oci, plain, strict=True))
+    lost = sum(p and not o for o, p in zip(oci, plain, strict=True))
+    assert f"| OCI (`tiny`) | {won} / {lost} (p = " in (out / "results.md").read_text()
+
+
+def test_the_probe_report_refuses_records_run_with_other_settings(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    moved = json.loads(FAR_RECORDS[0].read_text())
+    moved["code"]["command"] = moved["code"]["command"].replace("--layout far", "--layout moved")
+    odd = tmp_path / "moved.json"
+    odd.write_text(json.dumps(moved))
+    with pytest.raises(SystemExit, match=r"moved\.json was run with other settings"):
+        _example("report_probes").main(["--out", str(tmp_path / "report"), str(FAR_RECORDS[1]), str(odd)])

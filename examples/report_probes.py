@@ -1,0 +1,71 @@
+"""One report over `probe_long_tasks.py` cells that differ only in variant and training seed: the benchmark's
+own tables (rows paired with plain on the same evaluation episodes, seeds pooled, per-task rates with box
+sensitivity) and chart, for probes run in separate folders and sessions, e.g. the far layout's three seeds of
+OCI and plain:
+
+    .venv/bin/python examples/report_probes.py --out outputs/far5_report \\
+        examples/results/probe_long_tasks/{oci,plain}_far5-seed{0,1,2}.json
+
+Each record's own probe command (kept in it) gives its settings; records whose settings differ otherwise are
+refused, since their rows would not compare. Writes OUT/results.{md,json,png}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+from dataclasses import replace
+from pathlib import Path
+
+from probe_long_tasks import parse_args as parse_probe_args
+from probe_long_tasks import probe_budget
+
+from lerobot_oci.benchmark import benchmark
+from lerobot_oci.benchmark.budgets import Budget
+
+PROBE_SCRIPT = "examples/probe_long_tasks.py"
+
+
+def record_budget(path: Path, record: dict) -> Budget:
+    """The budget a probe record was run under, read back from the probe command it keeps."""
+    argv = shlex.split(record["code"]["command"])
+    if PROBE_SCRIPT not in argv:
+        raise SystemExit(
+            f"report_probes: {path} was not made by {PROBE_SCRIPT} (its command: {argv[:2]}); give probe records"
+        )
+    return probe_budget(parse_probe_args(argv[argv.index(PROBE_SCRIPT) + 1 :]))
+
+
+def merged_budget(budgets: dict[Path, Budget]) -> Budget:
+    """One budget holding every record's variant and seed; any other difference between records is refused."""
+    first_path, first = next(iter(budgets.items()))
+    for path, budget in budgets.items():
+        if replace(budget, variants=(), seeds=()) != replace(first, variants=(), seeds=()):
+            raise SystemExit(f"report_probes: {path} was run with other settings than {first_path}; report them apart")
+    variants = tuple(dict.fromkeys(v for b in budgets.values() for v in b.variants))
+    # plain first, so that the tables pair every other row with it, as the benchmark's own report does
+    variants = tuple(sorted(variants, key=lambda v: v != "plain"))
+    return replace(first, variants=variants, seeds=tuple(sorted({s for b in budgets.values() for s in b.seeds})))
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, help="a folder of its own for the report")
+    parser.add_argument("records", type=Path, nargs="+", help="probe cell records (OUT/cells/<cell>.json or copies)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
+    records = {path: json.loads(path.read_text()) for path in args.records}
+    budget = merged_budget({path: record_budget(path, record) for path, record in records.items()})
+    cells = args.out / "cells"  # the runner reads finished cells by their keys
+    cells.mkdir(parents=True, exist_ok=True)
+    for record in records.values():
+        (cells / f"{record['key']}.json").write_text(json.dumps(record, indent=1))
+    benchmark(budget, args.out, report_only=True, measure=False, cells=cells)
+    print(f"report: {args.out / 'results.md'}")
+    return args.out
+
+
+if __name__ == "__main__":
+    main()
