@@ -30,7 +30,7 @@ PROBE_SCRIPT = "examples/probe_long_tasks.py"
 
 def record_budget(path: Path, record: dict) -> Budget:
     """The budget a probe record was run under, read back from the probe command it keeps."""
-    argv = shlex.split(record["code"]["command"])
+    argv = shlex.split(record.get("code", {}).get("command", ""))  # a cell record keeps its command under `code`
     if PROBE_SCRIPT not in argv:
         raise SystemExit(
             f"report_probes: {path} was not made by {PROBE_SCRIPT} (its command: {argv[:2]}); give probe records"

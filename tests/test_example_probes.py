@@ -260,3 +260,13 @@ def test_the_probe_report_refuses_records_run_with_other_settings(tmp_path, monk
     odd.write_text(json.dumps(moved))
     with pytest.raises(SystemExit, match=r"moved\.json was run with other settings"):
         _example("report_probes").main(["--out", str(tmp_path / "report"), str(FAR_RECORDS[1]), str(odd)])
+
+
+def test_the_probe_report_refuses_a_record_that_names_no_probe_command(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    record = json.loads(FAR_RECORDS[0].read_text())
+    del record["code"]
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps(record))
+    with pytest.raises(SystemExit, match=r"bare\.json was not made by examples/probe_long_tasks\.py"):
+        _example("report_probes").main(["--out", str(tmp_path / "report"), str(bare)])
