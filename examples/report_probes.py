@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 import shlex
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,9 +45,8 @@ def merged_budget(budgets: dict[Path, Budget]) -> Budget:
     for path, budget in budgets.items():
         if replace(budget, variants=(), seeds=()) != replace(first, variants=(), seeds=()):
             raise SystemExit(f"report_probes: {path} was run with other settings than {first_path}; report them apart")
+    # the report orders its rows and picks the rows it pairs against by name, so the order here does not matter
     variants = tuple(dict.fromkeys(v for b in budgets.values() for v in b.variants))
-    # plain first, so that the tables pair every other row with it, as the benchmark's own report does
-    variants = tuple(sorted(variants, key=lambda v: v != "plain"))
     return replace(first, variants=variants, seeds=tuple(sorted({s for b in budgets.values() for s in b.seeds})))
 
 
@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> Path:
     budget = merged_budget({path: record_budget(path, record) for path, record in records.items()})
     cells = args.out / "cells"  # the runner reads finished cells by their keys
     cells.mkdir(parents=True, exist_ok=True)
-    for record in records.values():
-        (cells / f"{record['key']}.json").write_text(json.dumps(record, indent=1))
+    for path, record in records.items():
+        shutil.copyfile(path, cells / f"{record['key']}.json")
     benchmark(budget, args.out, report_only=True, measure=False, cells=cells)
     print(f"report: {args.out / 'results.md'}")
     return args.out
