@@ -36,7 +36,14 @@ def record_budget(path: Path, record: dict) -> Budget:
         raise SystemExit(
             f"report_probes: {path} was not made by {PROBE_SCRIPT} (its command: {argv[:2]}); give probe records"
         )
-    return probe_budget(parse_probe_args(argv[argv.index(PROBE_SCRIPT) + 1 :]))
+    try:
+        probe_args = parse_probe_args(argv[argv.index(PROBE_SCRIPT) + 1 :])
+    except SystemExit:  # argparse has printed what it could not read; name the record that carries it
+        raise SystemExit(
+            f"report_probes: {path}'s probe command does not parse with today's {PROBE_SCRIPT} (argparse's message "
+            "above); report it from a worktree of the commit the record names"
+        ) from None
+    return probe_budget(probe_args)
 
 
 def merged_budget(budgets: dict[Path, Budget]) -> Budget:

@@ -270,3 +270,13 @@ def test_the_probe_report_refuses_a_record_that_names_no_probe_command(tmp_path,
     bare.write_text(json.dumps(record))
     with pytest.raises(SystemExit, match=r"bare\.json was not made by examples/probe_long_tasks\.py"):
         _example("report_probes").main(["--out", str(tmp_path / "report"), str(bare)])
+
+
+def test_the_probe_report_names_a_record_whose_command_the_probe_no_longer_reads(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    record = json.loads(FAR_RECORDS[0].read_text())
+    record["code"]["command"] += " --a-flag-the-probe-dropped 1"
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(record))
+    with pytest.raises(SystemExit, match=r"old\.json's probe command does not parse"):
+        _example("report_probes").main(["--out", str(tmp_path / "report"), str(old)])
