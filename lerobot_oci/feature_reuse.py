@@ -16,8 +16,8 @@ The paper leaves MSC's output width open. By default each rate group merges its 
 and W^K, W^V project from there; `merge_to_head_width` merges to the group's own heads' width instead
 (h_i x d_h), which divides the cost of the merges and of W^K, W^V (about 90 % of a block's multiply-adds with
 the ~100 memory tokens of an augmented Kitchen instruction) by D' / (h_i x d_h), 4 at the defaults. It is a
-different network, hence a switch (`OCIConfig.msc_to_head_width`) with its own benchmark row (`oci_lean`, less
-accurate than the full width in the standard budget: the README's "Measured figures").
+different network, hence a switch (`OCIConfig.msc_to_head_width`) with its own benchmark row (`oci_lean`: in the
+standard budget it loses the burner in every seed; the README's "Measured figures").
 """
 
 from __future__ import annotations
