@@ -79,8 +79,11 @@ def train_command(
     ]
 
 
-def eval_command(cell: Cell, budget: Budget, checkpoint: Path, output: Path, device: str) -> list[str]:
-    """Stock `lerobot-eval` with one vector env per task, so `eval_info.json` reports each task."""
+def eval_command(
+    cell: Cell, budget: Budget, checkpoint: Path, output: Path, device: str, first_seed: int = EVAL_SEED
+) -> list[str]:
+    """Stock `lerobot-eval` with one vector env per task, so `eval_info.json` reports each task; a task's
+    episode i starts from seed `first_seed + i`, so a later first seed evaluates further episodes."""
     return [
         "lerobot-eval",
         f"--policy.path={checkpoint}",
@@ -95,7 +98,7 @@ def eval_command(cell: Cell, budget: Budget, checkpoint: Path, output: Path, dev
         f"--eval.n_episodes={budget.eval_episodes}",
         f"--eval.batch_size={min(budget.eval_batch_size, budget.eval_episodes)}",
         "--eval.use_async_envs=false",
-        f"--seed={EVAL_SEED}",
+        f"--seed={first_seed}",
         f"--output_dir={output}",
     ]
 
@@ -124,7 +127,7 @@ def write_result(path: Path, record: dict) -> None:
     os.replace(partial, path)
 
 
-def cell_record(cell: Cell, per_task: dict[str, list[bool]], **details) -> dict:
+def cell_record(cell: Cell, per_task: dict[str, list[bool]], eval_seed: int = EVAL_SEED, **details) -> dict:
     episodes = [s for successes in per_task.values() for s in successes]
     return {
         "key": cell.key,
@@ -132,7 +135,7 @@ def cell_record(cell: Cell, per_task: dict[str, list[bool]], **details) -> dict:
         "success_rate": sum(episodes) / len(episodes),
         "n_episodes": len(episodes),
         "per_task": {task: {"success_rate": sum(s) / len(s), "successes": s} for task, s in per_task.items()},
-        "eval_seed": EVAL_SEED,
+        "eval_seed": eval_seed,
         **details,
     }
 

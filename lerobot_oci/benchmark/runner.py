@@ -173,7 +173,9 @@ def frames_in(root: Path, episodes: list[int]) -> int:
     return sum(lengths[i] for i in episodes)
 
 
-def _run_logged(command: list[str], log: Path, threads: int) -> str:
+def run_logged(command: list[str], log: Path, threads: int) -> str:
+    """Run one of this environment's CLIs (`lerobot-train`, `lerobot-eval`) on `threads` threads with its output
+    in `log`; its text, or `CellFailed` with the log's tail."""
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     env.setdefault("MUJOCO_GL", "egl")
     with log.open("w") as handle:
@@ -195,7 +197,7 @@ def _evaluate(cell: Cell, budget: Budget, layout: Layout, device: str, threads: 
         shutil.rmtree(run / "eval")
     evaluate = eval_command(cell, budget, _checkpoint(layout, cell), run / "eval", device)
     start = time.monotonic()
-    _run_logged(evaluate, run / "eval.log", threads)
+    run_logged(evaluate, run / "eval.log", threads)
     eval_seconds = time.monotonic() - start
     eval_info = json.loads((run / "eval" / "eval_info.json").read_text())
     return successes_per_task(eval_info), round(eval_seconds, 1), evaluate
@@ -226,7 +228,7 @@ def run_cell(
         training.close_interrupted()
     if done < steps:
         command, log = training.begin(done)
-        _run_logged(command, log, threads)
+        run_logged(command, log, threads)
         training.finish()
     training.prune()
     per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)

@@ -1,0 +1,168 @@
+"""More evaluation episodes for finished probe cells, to settle a comparison the first 20 per task leave open.
+
+`lerobot-eval` starts a task's episode i from seed `eval_seed + i`, so evaluating a cell's checkpoint from the
+seed after its last episode and appending the outcomes gives exactly the record a longer evaluation would
+have given. This does that for each record given with `--extend` (its checkpoint must be on this machine), takes
+the records given with `--keep` as they are (a seed whose checkpoint is gone), and reports every row pooled over
+its records, paired with plain episode by episode (same training seed, task and evaluation seed), per task
+and overall, e.g. the far layout:
+
+    .venv/bin/python examples/probe_more_episodes.py --out outputs/far5_more --episodes 60 \\
+        --extend examples/results/probe_long_tasks/{oci,plain}_far5-seed{1,2}.json \\
+        --keep examples/results/probe_long_tasks/{oci,plain}_far5-seed0.json
+
+Writes OUT/cells/<cell>.json (the extended records; a rerun skips those already extended) and OUT/results.{md,json}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+from report_probes import record_budget
+from tqdm import tqdm
+
+from lerobot_oci.benchmark.cells import Cell, cell_record, eval_command, successes_per_task, write_result
+from lerobot_oci.benchmark.paired import episode_outcomes, sign_test, wins_and_losses
+from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.runner import check_held_out, run_logged
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+REFERENCE = "plain"
+
+
+def episodes_per_task(path: Path, record: dict) -> int:
+    counts = {len(task["successes"]) for task in record["per_task"].values()}
+    if len(counts) != 1:
+        raise SystemExit(f"probe_more_episodes: {path} has tasks with different episode counts {sorted(counts)}")
+    return counts.pop()
+
+
+def training_data(record: dict) -> Path:
+    """The dataset the cell trained on, from its `lerobot-train` command: its recording names the seeds to avoid."""
+    found = re.search(r"--dataset\.root=(\S+)", record["commands"]["train"])
+    return Path(found.group(1))
+
+
+def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
+    """`record` with `episodes` more evaluation episodes per task, from the seed after its last one."""
+    checkpoint = Path(record["checkpoint"])
+    cell = Cell(**record["cell"])
+    have = episodes_per_task(path, record)
+    first_seed = record["eval_seed"] + have
+    data = training_data(record)
+    check_held_out(data, first_seed, episodes)
+    budget = replace(record_budget(path, record), eval_episodes=episodes)
+    run = out / "runs" / cell.key
+    run.mkdir(parents=True, exist_ok=True)
+    command = eval_command(cell, budget, checkpoint, run / "eval", "cpu", first_seed=first_seed)
+    start = time.monotonic()
+    run_logged(command, run / "eval.log", threads=1)
+    seconds = round(time.monotonic() - start, 1)
+    more = successes_per_task(json.loads((run / "eval" / "eval_info.json").read_text()))
+    if more.keys() != record["per_task"].keys():
+        raise SystemExit(f"probe_more_episodes: {cell.key} evaluated tasks {sorted(more)}, its record holds others")
+    per_task = {task: record["per_task"][task]["successes"] + more[task] for task in more}
+    kept = {name: value for name, value in record.items() if name not in ("per_task", "success_rate", "n_episodes")}
+    kept.pop("eval_seed")
+    extended = cell_record(cell, per_task, eval_seed=record["eval_seed"], **kept)
+    extended["more_episodes"] = {"first_seed": first_seed, "episodes": episodes, "seconds": seconds}
+    extended["more_episodes"]["command"] = " ".join(command)
+    extended["more_episodes"]["evaluated_by"] = provenance()
+    write_result(out / "cells" / f"{cell.key}.json", extended)
+    return extended
+
+
+def check_extendable(path: Path, record: dict, episodes: int, out: Path) -> None:
+    """Refuse, before anything runs, a record whose checkpoint or data is not here, or one already extended
+    by another count."""
+    if not (Path(record["checkpoint"]) / "config.json").is_file():
+        raise SystemExit(
+            f"probe_more_episodes: {path}'s checkpoint {record['checkpoint']} is not on this machine; give it with "
+            "--keep, or train the cell again with probe_long_tasks.py"
+        )
+    if not training_data(record).is_dir():
+        raise SystemExit(f"probe_more_episodes: {path}'s training data {training_data(record)} is not on this machine")
+    done = out / "cells" / f"{record['key']}.json"
+    if done.exists():
+        wanted = episodes_per_task(path, record) + episodes
+        if (got := episodes_per_task(done, json.loads(done.read_text()))) != wanted:
+            raise SystemExit(
+                f"probe_more_episodes: {done} holds {got} episodes per task, not {wanted}; use another --out"
+            )
+
+
+def paired_table(records: list[dict]) -> dict:
+    """Each row's success pooled over its records, per task and overall, and its episodes won and lost against
+    plain on the episodes both ran."""
+    outcomes = episode_outcomes(records)
+    table = {}
+    for row, columns in outcomes.items():
+        for column, mine in columns.items():
+            theirs = outcomes.get(REFERENCE, {}).get(column, {})
+            tasks = sorted({key[3] for key in mine})
+            entry = {}
+            for task in [*tasks, "all"]:
+                keys = [key for key in mine if task in ("all", key[3])]
+                shared = [key for key in keys if key in theirs]
+                wins, losses = wins_and_losses(mine, theirs, shared)
+                entry[task] = {
+                    "success": 100 * sum(mine[k] for k in keys) / len(keys),
+                    "episodes": len(keys),
+                    "seeds": sorted({key[1] for key in keys}),
+                    **({"wins": wins, "losses": losses, "p": sign_test(wins, losses)} if row != REFERENCE else {}),
+                }
+            table[f"{row} {column}"] = entry
+    return table
+
+
+def markdown(table: dict) -> str:
+    tasks = [task for task in next(iter(table.values())) if task != "all"]
+    lines = [
+        "| row | " + " | ".join(tasks) + " | all | won / lost against plain |",
+        "|---" * (len(tasks) + 3) + "|",
+    ]
+    for row, entry in table.items():
+        rates = " | ".join(f"{entry[t]['success']:.1f} ({entry[t]['episodes']})" for t in [*tasks, "all"])
+        pairs = entry["all"]
+        against = f"{pairs['wins']} / {pairs['losses']} (p = {pairs['p']:.3f})" if "wins" in pairs else "-"
+        lines.append(f"| {row} | {rates} | {against} |")
+    return "\n".join(lines) + "\n\nSuccess % (episodes); the counts pair episodes of the same seed, task and index.\n"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--episodes", type=int, default=60, help="more episodes per task for each --extend record")
+    parser.add_argument("--extend", type=Path, nargs="+", default=[], help="probe records to evaluate further")
+    parser.add_argument("--keep", type=Path, nargs="*", default=[], help="probe records to report as they are")
+    parser.add_argument("--workers", type=int, default=2, help="evaluations at once (one thread each)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
+    to_extend = {path: json.loads(path.read_text()) for path in args.extend}
+    for path, record in to_extend.items():
+        check_extendable(path, record, args.episodes, args.out)
+    todo = {p: r for p, r in to_extend.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
+    with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
+        jobs = [pool.submit(extend, path, record, args.episodes, args.out) for path, record in todo.items()]
+        for job in jobs:
+            bar.set_postfix_str(f"{job.result()['key']}: {job.result()['success_rate']:.0%}")
+            bar.update()
+    extended = [json.loads((args.out / "cells" / f"{r['key']}.json").read_text()) for r in to_extend.values()]
+    table = paired_table(extended + [json.loads(path.read_text()) for path in args.keep])
+    write_result(args.out / "results.json", {"rows": table, "code": provenance()})
+    (args.out / "results.md").write_text(markdown(table))
+    print(markdown(table))
+    return table
+
+
+if __name__ == "__main__":
+    main()
