@@ -71,8 +71,9 @@ def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
     if more.keys() != record["per_task"].keys():
         raise SystemExit(f"probe_more_episodes: {cell.key} evaluated tasks {sorted(more)}, its record holds others")
     per_task = {task: record["per_task"][task]["successes"] + more[task] for task in more}
-    kept = {name: value for name, value in record.items() if name not in ("per_task", "success_rate", "n_episodes")}
-    kept.pop("eval_seed")
+    # everything else of the record (its training, commands, code) stays; what cell_record derives is made anew
+    derived = ("key", "cell", "per_task", "success_rate", "n_episodes", "eval_seed")
+    kept = {name: value for name, value in record.items() if name not in derived}
     extended = cell_record(cell, per_task, eval_seed=record["eval_seed"], **kept)
     extended["more_episodes"] = {"first_seed": first_seed, "episodes": episodes, "seconds": seconds}
     extended["more_episodes"]["command"] = " ".join(command)

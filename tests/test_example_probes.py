@@ -280,3 +280,94 @@ def test_the_probe_report_names_a_record_whose_command_the_probe_no_longer_reads
     old.write_text(json.dumps(record))
     with pytest.raises(SystemExit, match=r"old\.json's probe command does not parse"):
         _example("report_probes").main(["--out", str(tmp_path / "report"), str(old)])
+
+
+def _extendable(tmp_path: Path, source: Path, recording_seeds: list[int]) -> tuple[Path, dict]:
+    """A copy of a far record whose checkpoint and training data exist under tmp_path."""
+    record = json.loads(source.read_text())
+    checkpoint = tmp_path / record["key"] / "pretrained_model"
+    checkpoint.mkdir(parents=True)
+    (checkpoint / "config.json").write_text("{}")
+    data = tmp_path / "data" / "kitchen-far-left"
+    (data / "meta").mkdir(parents=True, exist_ok=True)
+    (data / "meta" / "kitchen_recording.json").write_text(
+        json.dumps({"episodes": [{"seed": s} for s in recording_seeds], "rejected_seeds": {}})
+    )
+    record["checkpoint"] = str(checkpoint)
+    record["commands"]["train"] = f"lerobot-train --dataset.root={data} --steps=1"
+    path = tmp_path / f"{record['key']}.json"
+    path.write_text(json.dumps(record))
+    return path, record
+
+
+def test_more_episodes_continue_from_the_seed_after_the_records_last_and_append_to_it(tmp_path, monkeypatch):
+    from lerobot_oci.benchmark.cells import EVAL_SEED
+
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    more = _example("probe_more_episodes")
+    path, record = _extendable(tmp_path, FAR_RECORDS[0], recording_seeds=[0, 1])
+    commands = []
+
+    def evaluate(command, log, threads):  # lerobot-eval's eval_info.json: every new episode fails but the first
+        commands.append(command)
+        output = Path(next(a for a in command if a.startswith("--output_dir=")).split("=", 1)[1])
+        output.mkdir(parents=True)
+        per_task = [{"task_group": t, "metrics": {"successes": [True, False, False]}} for t in record["per_task"]]
+        (output / "eval_info.json").write_text(json.dumps({"per_task": per_task}))
+        return ""
+
+    monkeypatch.setattr(more, "run_logged", evaluate)
+    extended = more.extend(path, record, 3, tmp_path / "out")
+    [command] = commands
+    # lerobot-eval seeds a task's episode i with seed + i: the record's 20 episodes were seeds 10^7 .. 10^7 + 19.
+    assert f"--seed={EVAL_SEED + 20}" in command and "--eval.n_episodes=3" in command
+    for task, result in record["per_task"].items():
+        assert extended["per_task"][task]["successes"] == result["successes"] + [True, False, False]
+    old = sum(sum(t["successes"]) for t in record["per_task"].values())
+    assert extended["success_rate"] == pytest.approx((old + 5) / 115)
+    assert extended["eval_seed"] == EVAL_SEED and extended["more_episodes"]["first_seed"] == EVAL_SEED + 20
+    assert json.loads((tmp_path / "out" / "cells" / f"{record['key']}.json").read_text()) == extended
+
+
+def test_more_episodes_refuse_seeds_the_training_data_was_recorded_from(tmp_path, monkeypatch):
+    from lerobot_oci.benchmark.cells import EVAL_SEED
+
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    more = _example("probe_more_episodes")
+    path, record = _extendable(tmp_path, FAR_RECORDS[0], recording_seeds=[EVAL_SEED + 21])
+    monkeypatch.setattr(more, "run_logged", lambda *args, **kwargs: pytest.fail("evaluated on a recording seed"))
+    with pytest.raises(ValueError, match="include 1 recording seeds"):
+        more.extend(path, record, 3, tmp_path / "out")
+
+
+def test_more_episodes_name_a_record_whose_checkpoint_is_not_here(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    more = _example("probe_more_episodes")
+    record = json.loads(FAR_RECORDS[0].read_text())
+    record["checkpoint"] = str(tmp_path / "gone")
+    with pytest.raises(SystemExit, match=r"checkpoint .*gone is not on this machine; give it with --keep"):
+        more.check_extendable(FAR_RECORDS[0], record, 3, tmp_path / "out")
+
+
+def test_more_episodes_pair_each_row_with_plain_on_the_same_seed_task_and_episode():
+    more = _example("probe_more_episodes")
+
+    def record(variant: str, seed: int, burner: list[bool], microwave: list[bool]) -> dict:
+        cell = {"variant": variant, "backend": None if variant == "plain" else "tiny", "layout": "far"}
+        per_task = {"bottom_burner": {"successes": burner}, "microwave": {"successes": microwave}}
+        return {"cell": {**cell, "view": "left", "demos": 25, "seed": seed}, "per_task": per_task, "eval_seed": 7}
+
+    table = more.paired_table(
+        [
+            record("oci", 0, [True, True], [False, True]),
+            record("plain", 0, [False, True], [True, True]),
+            record("oci", 1, [True, False, True], [True, True, True]),  # seed 1 was evaluated longer
+            record("plain", 1, [False, False, False], [True, False, True]),
+        ]
+    )
+    oci = table["oci[tiny] far/25"]
+    # Seed 0: OCI wins burner 0, loses microwave 0; seed 1: wins burner 0 and 2, and microwave 1.
+    assert (oci["all"]["wins"], oci["all"]["losses"]) == (4, 1)
+    assert (oci["microwave"]["wins"], oci["microwave"]["losses"]) == (1, 1)
+    assert oci["all"]["success"] == pytest.approx(100 * 8 / 10) and oci["all"]["seeds"] == [0, 1]
+    assert table["plain far/25"]["bottom_burner"]["success"] == pytest.approx(100 * 1 / 5)
