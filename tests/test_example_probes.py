@@ -2,7 +2,8 @@
 actions when it is there, and only then, and scores the demonstrator's box sensitivity; `probe_rollout_failures.py`
 sorts failures by how far the joint got; `probe_long_tasks.py` records the demonstrations with the remedy it is
 given, in the layout it is given; `probe_offset_success.py` finds the offsets lerobot-eval's episodes start with
-and splits their outcomes by them; `report_probes.py` reports probe cells together only when they compare."""
+and splits their outcomes by them; `report_probes.py` reports probe cells together only when they compare;
+`probe_more_episodes.py` evaluates a cell further from the seed after its last episode and pairs the rows."""
 
 from __future__ import annotations
 
