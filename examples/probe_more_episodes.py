@@ -32,7 +32,7 @@ from tqdm import tqdm
 from lerobot_oci.benchmark.cells import Cell, cell_record, eval_command, successes_per_task, write_result
 from lerobot_oci.benchmark.paired import episode_outcomes, sign_test, wins_and_losses
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.runner import check_held_out, run_logged
+from lerobot_oci.benchmark.runner import CellFailed, check_held_out, run_logged
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -147,16 +147,29 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--keep", type=Path, nargs="*", default=[], help="probe records to report as they are")
     parser.add_argument("--workers", type=int, default=2, help="evaluations at once (one thread each)")
     args = parser.parse_args(argv)
+    if not args.extend and not args.keep:
+        parser.error("give the records to report: --extend (to evaluate further) and / or --keep")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
     to_extend = {path: json.loads(path.read_text()) for path in args.extend}
     for path, record in to_extend.items():
         check_extendable(path, record, args.episodes, args.out)
     todo = {p: r for p, r in to_extend.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
+    failed = []
     with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
-        jobs = [pool.submit(extend, path, record, args.episodes, args.out) for path, record in todo.items()]
-        for job in jobs:
-            bar.set_postfix_str(f"{job.result()['key']}: {job.result()['success_rate']:.0%}")
+        jobs = {
+            pool.submit(extend, path, record, args.episodes, args.out): record["key"] for path, record in todo.items()
+        }
+        for job, key in jobs.items():
+            try:
+                bar.set_postfix_str(f"{key}: {job.result()['success_rate']:.0%}")
+            except CellFailed as error:  # the others go on; their records are kept for the rerun
+                failed.append(f"{key}: {str(error).splitlines()[0]}")
             bar.update()
+    if failed:
+        raise SystemExit(
+            f"probe_more_episodes: {len(failed)} evaluation(s) failed (a rerun evaluates only those):\n"
+            + "\n".join(failed)
+        )
     extended = [json.loads((args.out / "cells" / f"{r['key']}.json").read_text()) for r in to_extend.values()]
     table = paired_table(extended + [json.loads(path.read_text()) for path in args.keep])
     write_result(args.out / "results.json", {"rows": table, "code": provenance()})

@@ -330,6 +330,29 @@ def test_more_episodes_continue_from_the_seed_after_the_records_last_and_append_
     assert json.loads((tmp_path / "out" / "cells" / f"{record['key']}.json").read_text()) == extended
 
 
+def test_a_failed_evaluation_is_named_in_one_line_and_the_other_records_are_kept(tmp_path, monkeypatch):
+    from lerobot_oci.benchmark.runner import CellFailed
+
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    more = _example("probe_more_episodes")
+    (broken, _), (fine, kept) = (_extendable(tmp_path, source, [0]) for source in FAR_RECORDS[:2])
+
+    def evaluate(command, log, threads):
+        if "seed0" in " ".join(command):
+            raise CellFailed(f"lerobot-eval failed ({log}):\nTraceback ... MuJoCo error")
+        output = Path(next(a for a in command if a.startswith("--output_dir=")).split("=", 1)[1])
+        output.mkdir(parents=True)
+        per_task = [{"task_group": t, "metrics": {"successes": [True]}} for t in kept["per_task"]]
+        (output / "eval_info.json").write_text(json.dumps({"per_task": per_task}))
+
+    monkeypatch.setattr(more, "run_logged", evaluate)
+    argv = ["--out", str(tmp_path / "out"), "--episodes", "1", "--workers", "1", "--extend", str(broken), str(fine)]
+    named = r"1 evaluation\(s\) failed .*\n.*seed0: lerobot-eval failed \(.*eval\.log\):$"  # the cell and its log
+    with pytest.raises(SystemExit, match=named):
+        more.main(argv)
+    assert (tmp_path / "out" / "cells" / f"{kept['key']}.json").exists()
+
+
 def test_more_episodes_refuse_seeds_the_training_data_was_recorded_from(tmp_path, monkeypatch):
     from lerobot_oci.benchmark.cells import EVAL_SEED
 
