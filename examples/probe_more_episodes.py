@@ -10,8 +10,12 @@ and overall, e.g. the far layout:
     .venv/bin/python examples/probe_more_episodes.py --out outputs/far5_more --episodes 60 \\
         --extend examples/results/probe_long_tasks/{oci,plain}_far5-seed{1,2}.json \\
         --keep examples/results/probe_long_tasks/{oci,plain}_far5-seed0.json
+    # the same report from the committed extended records, on any machine (nothing is evaluated)
+    .venv/bin/python examples/probe_more_episodes.py --out outputs/far5_report \\
+        --keep examples/results/probe_more_episodes_far5/cells/*.json \\
+        examples/results/probe_long_tasks/{oci,plain}_far5-seed0.json
 
-Writes OUT/cells/<cell>.json (the extended records; a rerun skips those already extended) and OUT/results.{md,json}.
+Writes OUT/cells/<cell>.json (the extended records; a rerun skips those already extended) and OUT/results.{md,json,png}.
 """
 
 from __future__ import annotations
@@ -139,6 +143,38 @@ def markdown(table: dict) -> str:
     return "\n".join(lines) + "\n\nSuccess % (episodes); the counts pair episodes of the same seed, task and index.\n"
 
 
+def draw(table: dict, path: Path) -> None:
+    """Each row's success per task and overall, with the binomial standard error of its pooled episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(next(iter(table.values())))
+    fig, ax = plt.subplots(figsize=(8, 4))
+    width = 0.8 / len(table)
+    for i, (row, entry) in enumerate(table.items()):
+        shares = np.array([entry[t]["success"] / 100 for t in tasks])
+        episodes = np.array([entry[t]["episodes"] for t in tasks])
+        errors = 100 * np.sqrt(shares * (1 - shares) / episodes)
+        ax.bar(np.arange(len(tasks)) + i * width, 100 * shares, width, yerr=errors, capsize=3, label=row)
+    ax.set_xticks(np.arange(len(tasks)) + width * (len(table) - 1) / 2, [t.replace("_", " ") for t in tasks])
+    ax.set_ylabel("success % (pooled episodes, ± s.e.)")
+    title = []
+    for row, entry in table.items():
+        pairs = entry["all"]
+        title.append(
+            f"{row}: {pairs['episodes']} episodes"
+            + (f", {pairs['wins']} / {pairs['losses']} against plain" if "wins" in pairs else "")
+        )
+    ax.set_title("; ".join(title), fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
@@ -174,6 +210,7 @@ def main(argv: list[str] | None = None) -> dict:
     table = paired_table(extended + [json.loads(path.read_text()) for path in args.keep])
     write_result(args.out / "results.json", {"rows": table, "code": provenance()})
     (args.out / "results.md").write_text(markdown(table))
+    draw(table, args.out / "results.png")
     print(markdown(table))
     return table
 

@@ -373,7 +373,7 @@ def test_more_episodes_name_a_record_whose_checkpoint_is_not_here(tmp_path, monk
         more.check_extendable(FAR_RECORDS[0], record, 3, tmp_path / "out")
 
 
-def test_more_episodes_pair_each_row_with_plain_on_the_same_seed_task_and_episode():
+def test_more_episodes_pair_each_row_with_plain_on_the_same_seed_task_and_episode(tmp_path):
     more = _example("probe_more_episodes")
 
     def record(variant: str, seed: int, burner: list[bool], microwave: list[bool]) -> dict:
@@ -395,3 +395,5 @@ def test_more_episodes_pair_each_row_with_plain_on_the_same_seed_task_and_episod
     assert (oci["microwave"]["wins"], oci["microwave"]["losses"]) == (1, 1)
     assert oci["all"]["success"] == pytest.approx(100 * 8 / 10) and oci["all"]["seeds"] == [0, 1]
     assert table["plain far/25"]["bottom_burner"]["success"] == pytest.approx(100 * 1 / 5)
+    more.draw(table, tmp_path / "results.png")
+    assert (tmp_path / "results.png").read_bytes().startswith(b"\x89PNG")
