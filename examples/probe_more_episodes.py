@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
@@ -66,6 +67,7 @@ def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
     check_held_out(data, first_seed, episodes)
     budget = replace(record_budget(path, record), eval_episodes=episodes)
     run = out / "runs" / cell.key
+    shutil.rmtree(run / "eval", ignore_errors=True)  # what a failed attempt left must not be read as this one's
     run.mkdir(parents=True, exist_ok=True)
     command = eval_command(cell, budget, checkpoint, run / "eval", "cpu", first_seed=first_seed)
     start = time.monotonic()
