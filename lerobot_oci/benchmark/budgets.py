@@ -80,7 +80,8 @@ class Budget:
 
 STANDARD_EPOCHS = 60.0
 """The standard budget's steps rule (README, "The steps rule"): in the pilot run the plain policy's success
-rose from 36 % at 30 epochs to 56 % at 61, most on the long tasks, while its held-out loss had flattened."""
+rose from 36 % at 30 epochs to 56 % at 61, most on the long tasks, while its held-out loss had flattened. It
+still rises after 60 (the README's "The steps rule"); the grid was trained at 60, so 60 it stays."""
 
 ALL_TASKS = ("slide_cabinet", "hinge_cabinet", "light_switch", "bottom_burner", "microwave")
 
