@@ -57,6 +57,11 @@ def training_data(record: dict) -> Path:
     return Path(found.group(1))
 
 
+def extended_path(out: Path, key: str) -> Path:
+    """Where a cell's extended record lives: a rerun skips the cells that have one."""
+    return out / "cells" / f"{key}.json"
+
+
 def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
     """`record` with `episodes` more evaluation episodes per task, from the seed after its last one."""
     checkpoint = Path(record["checkpoint"])
@@ -84,7 +89,7 @@ def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
     extended["more_episodes"] = {"first_seed": first_seed, "episodes": episodes, "seconds": seconds}
     extended["more_episodes"]["command"] = " ".join(command)
     extended["more_episodes"]["evaluated_by"] = provenance()
-    write_result(out / "cells" / f"{cell.key}.json", extended)
+    write_result(extended_path(out, cell.key), extended)
     return extended
 
 
@@ -98,7 +103,7 @@ def check_extendable(path: Path, record: dict, episodes: int, out: Path) -> None
         )
     if not training_data(record).is_dir():
         raise SystemExit(f"probe_more_episodes: {path}'s training data {training_data(record)} is not on this machine")
-    done = out / "cells" / f"{record['key']}.json"
+    done = extended_path(out, record["key"])
     if done.exists():
         wanted = episodes_per_task(path, record) + episodes
         if (got := episodes_per_task(done, json.loads(done.read_text()))) != wanted:
@@ -191,7 +196,7 @@ def main(argv: list[str] | None = None) -> dict:
     to_extend = {path: json.loads(path.read_text()) for path in args.extend}
     for path, record in to_extend.items():
         check_extendable(path, record, args.episodes, args.out)
-    todo = {p: r for p, r in to_extend.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
+    todo = {p: r for p, r in to_extend.items() if not extended_path(args.out, r["key"]).exists()}
     failed = []
     with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
         jobs = {
@@ -208,12 +213,13 @@ def main(argv: list[str] | None = None) -> dict:
             f"probe_more_episodes: {len(failed)} evaluation(s) failed (a rerun evaluates only those):\n"
             + "\n".join(failed)
         )
-    extended = [json.loads((args.out / "cells" / f"{r['key']}.json").read_text()) for r in to_extend.values()]
+    extended = [json.loads(extended_path(args.out, r["key"]).read_text()) for r in to_extend.values()]
     table = paired_table(extended + [json.loads(path.read_text()) for path in args.keep])
     write_result(args.out / "results.json", {"rows": table, "code": provenance()})
-    (args.out / "results.md").write_text(markdown(table))
+    text = markdown(table)
+    (args.out / "results.md").write_text(text)
     draw(table, args.out / "results.png")
-    print(markdown(table))
+    print(text)
     return table
 
 
