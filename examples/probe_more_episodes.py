@@ -3,9 +3,10 @@
 `lerobot-eval` starts a task's episode i from seed `eval_seed + i`, so evaluating a cell's checkpoint from the
 seed after its last episode and appending the outcomes gives exactly the record a longer evaluation would
 have given. This does that for each record given with `--extend` (its checkpoint must be on this machine), takes
-the records given with `--keep` as they are (a seed whose checkpoint is gone), and reports every row pooled over
-its records, paired with plain episode by episode (same training seed, task and evaluation seed), per task
-and overall, e.g. the far layout:
+the records given with `--keep` as they are (a seed whose checkpoint is gone), and writes the benchmark's report
+of them all (`report_probes.py`): every row pooled over its records, paired with plain episode by episode (same
+training seed, task and episode index; a longer record pairs only on the episodes both ran), per task and
+overall, e.g. the far layout:
 
     .venv/bin/python examples/probe_more_episodes.py --out outputs/far5_more --episodes 60 \\
         --extend examples/results/probe_long_tasks/{oci,plain}_far5-seed{1,2}.json \\
@@ -15,7 +16,8 @@ and overall, e.g. the far layout:
         --keep examples/results/probe_more_episodes_far5/cells/*.json \\
         examples/results/probe_long_tasks/{oci,plain}_far5-seed0.json
 
-Writes OUT/cells/<cell>.json (the extended records; a rerun skips those already extended) and OUT/results.{md,json,png}.
+Writes OUT/cells/<cell>.json (the extended records; a rerun skips those already extended) and the report,
+OUT/results.{md,json,png}.
 """
 
 from __future__ import annotations
@@ -31,17 +33,14 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
-from report_probes import record_budget
+from report_probes import record_budget, report
 from tqdm import tqdm
 
 from lerobot_oci.benchmark.cells import Cell, cell_record, eval_command, successes_per_task, write_result
-from lerobot_oci.benchmark.paired import episode_outcomes, sign_test, wins_and_losses
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.runner import CellFailed, check_held_out, run_logged
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-REFERENCE = "plain"
 
 
 def episodes_per_task(path: Path, record: dict) -> int:
@@ -112,77 +111,7 @@ def check_extendable(path: Path, record: dict, episodes: int, out: Path) -> None
             )
 
 
-def paired_table(records: list[dict]) -> dict:
-    """Each row's success pooled over its records, per task and overall, and its episodes won and lost against
-    plain on the episodes both ran."""
-    outcomes = episode_outcomes(records)
-    table = {}
-    for row, columns in outcomes.items():
-        for column, mine in columns.items():
-            theirs = outcomes.get(REFERENCE, {}).get(column, {})
-            tasks = sorted({key[3] for key in mine})
-            entry = {}
-            for task in [*tasks, "all"]:
-                keys = [key for key in mine if task in ("all", key[3])]
-                shared = [key for key in keys if key in theirs]
-                wins, losses = wins_and_losses(mine, theirs, shared)
-                entry[task] = {
-                    "success": 100 * sum(mine[k] for k in keys) / len(keys),
-                    "episodes": len(keys),
-                    "seeds": sorted({key[1] for key in keys}),
-                    **({"wins": wins, "losses": losses, "p": sign_test(wins, losses)} if row != REFERENCE else {}),
-                }
-            table[f"{row} {column}"] = entry
-    return table
-
-
-def markdown(table: dict) -> str:
-    tasks = [task for task in next(iter(table.values())) if task != "all"]
-    lines = [
-        "| row | " + " | ".join(tasks) + " | all | won / lost against plain |",
-        "|---" * (len(tasks) + 3) + "|",
-    ]
-    for row, entry in table.items():
-        rates = " | ".join(f"{entry[t]['success']:.1f} ({entry[t]['episodes']})" for t in [*tasks, "all"])
-        pairs = entry["all"]
-        against = f"{pairs['wins']} / {pairs['losses']} (p = {pairs['p']:.3f})" if "wins" in pairs else "-"
-        lines.append(f"| {row} | {rates} | {against} |")
-    return "\n".join(lines) + "\n\nSuccess % (episodes); the counts pair episodes of the same seed, task and index.\n"
-
-
-def draw(table: dict, path: Path) -> None:
-    """Each row's success per task and overall, with the binomial standard error of its pooled episodes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    tasks = list(next(iter(table.values())))
-    fig, ax = plt.subplots(figsize=(8, 4))
-    width = 0.8 / len(table)
-    for i, (row, entry) in enumerate(table.items()):
-        shares = np.array([entry[t]["success"] / 100 for t in tasks])
-        episodes = np.array([entry[t]["episodes"] for t in tasks])
-        errors = 100 * np.sqrt(shares * (1 - shares) / episodes)
-        ax.bar(np.arange(len(tasks)) + i * width, 100 * shares, width, yerr=errors, capsize=3, label=row)
-    ax.set_xticks(np.arange(len(tasks)) + width * (len(table) - 1) / 2, [t.replace("_", " ") for t in tasks])
-    ax.set_ylabel("success % (pooled episodes, ± s.e.)")
-    title = []
-    for row, entry in table.items():
-        pairs = entry["all"]
-        title.append(
-            f"{row}: {pairs['episodes']} episodes"
-            + (f", {pairs['wins']} / {pairs['losses']} against plain" if "wins" in pairs else "")
-        )
-    ax.set_title("; ".join(title), fontsize=9)
-    ax.legend(fontsize=8)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
-def main(argv: list[str] | None = None) -> dict:
+def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--episodes", type=int, default=60, help="more episodes per task for each --extend record")
@@ -213,14 +142,10 @@ def main(argv: list[str] | None = None) -> dict:
             f"probe_more_episodes: {len(failed)} evaluation(s) failed (a rerun evaluates only those):\n"
             + "\n".join(failed)
         )
-    extended = [json.loads(extended_path(args.out, r["key"]).read_text()) for r in to_extend.values()]
-    table = paired_table(extended + [json.loads(path.read_text()) for path in args.keep])
-    write_result(args.out / "results.json", {"rows": table, "code": provenance()})
-    text = markdown(table)
-    (args.out / "results.md").write_text(text)
-    draw(table, args.out / "results.png")
-    print(text)
-    return table
+    extended = {extended_path(args.out, r["key"]): r for r in to_extend.values()}
+    report({path: json.loads(path.read_text()) for path in [*extended, *args.keep]}, args.out)
+    print((args.out / "results.md").read_text())
+    return args.out
 
 
 if __name__ == "__main__":

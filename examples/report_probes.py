@@ -57,19 +57,24 @@ def merged_budget(budgets: dict[Path, Budget]) -> Budget:
     return replace(first, variants=variants, seeds=tuple(sorted({s for b in budgets.values() for s in b.seeds})))
 
 
+def report(records: dict[Path, dict], out: Path) -> None:
+    """The benchmark's report of `records` (path: record) in `out`, under the budget they were run with."""
+    budget = merged_budget({path: record_budget(path, record) for path, record in records.items()})
+    cells = out / "cells"  # the runner reads finished cells by their keys
+    cells.mkdir(parents=True, exist_ok=True)
+    for path, record in records.items():
+        if path.resolve() != (cells / f"{record['key']}.json").resolve():  # a record may be written there already
+            shutil.copyfile(path, cells / f"{record['key']}.json")
+    benchmark(budget, out, report_only=True, measure=False, cells=cells)
+
+
 def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="a folder of its own for the report")
     parser.add_argument("records", type=Path, nargs="+", help="probe cell records (OUT/cells/<cell>.json or copies)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
-    records = {path: json.loads(path.read_text()) for path in args.records}
-    budget = merged_budget({path: record_budget(path, record) for path, record in records.items()})
-    cells = args.out / "cells"  # the runner reads finished cells by their keys
-    cells.mkdir(parents=True, exist_ok=True)
-    for path, record in records.items():
-        shutil.copyfile(path, cells / f"{record['key']}.json")
-    benchmark(budget, args.out, report_only=True, measure=False, cells=cells)
+    report({path: json.loads(path.read_text()) for path in args.records}, args.out)
     print(f"report: {args.out / 'results.md'}")
     return args.out
 

@@ -15,7 +15,7 @@ from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes
 from lerobot_oci.benchmark.command import check_budget
 from lerobot_oci.benchmark.paired import paired, sign_test
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
-from lerobot_oci.benchmark.report import aggregate, bar_positions, markdown, panel_bars, summarise
+from lerobot_oci.benchmark.report import aggregate, bar_positions, episode_counts, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
 from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, box_offset, frame_pool, shift_boxes
 
@@ -232,13 +232,17 @@ def test_report_tables_follow_the_paper_layout():
         "a row without a cell in a panel draws no bar there (not one at 0 %)"
     )
     assert [row for row, _ in panel_bars(rows, ["plain", "oci[tiny]"], "columns")] == ["plain", "oci[tiny]"]
-    text = markdown(budget, rows, {"blip2-blip2-fixed-left-10demos-seed0": "no weights"})
+    text = markdown(budget, rows, {"blip2-blip2-fixed-left-10demos-seed0": "no weights"}, episode_counts(records))
     assert "| OCI (`tiny`) | 75.0 ± 21.7 | 75.0 ± 21.7 | 61.7 / 69.4 |" in text
     assert "| Plain instruction | 25.0 ± 21.7 | – | – |" in text
-    two_seeds = markdown(replace(budget, seeds=(0, 1)), rows, {})
+    two_seeds = markdown(replace(budget, seeds=(0, 1)), rows, {}, [2])
     assert "| Plain instruction | 25.0 ± 21.7 (seeds so far: 0) | – | – |" in two_seeds, "a cell short of seeds says so"
     assert "| OCI (`tiny`) | 2 / 0 (p = 0.50) | – |" in text, "the light switch's two episodes, paired with plain's"
     assert "noisy" in text and "no weights" in text
+    assert "2 evaluation episodes per task" in text, "the count the cells hold"
+    assert "| OCI (`tiny`) | 2 / 0 (p = 0.50) | 0 / 0 (p = 1.00) |" in text, "light switch, then burner, paired"
+    longer = markdown(budget, rows, {}, [2, 5])
+    assert "2 to 5 evaluation episodes per task" in longer, "cells evaluated further say how far"
 
 
 def test_a_group_a_row_skips_centres_the_rows_it_has():
@@ -272,10 +276,14 @@ def test_rows_are_paired_on_the_same_episodes_of_the_same_training_seed():
         record("oci_no_abs", "tiny", 0, [F, F, F], [T, F, F]),
     ]
     pairs = paired(records)
-    assert pairs["oci[tiny]"]["moved/25"]["plain"] == {"wins": 2, "losses": 1, "pairs": 6, "p": 1.0}
-    assert pairs["oci_no_abs[tiny]"]["moved/25"]["plain"] | {"p": 0} == {"wins": 0, "losses": 2, "pairs": 6, "p": 0}
+    oci = pairs["oci[tiny]"]["moved/25"]["plain"]
+    assert oci | {"per_task": None} == {"wins": 2, "losses": 1, "pairs": 6, "p": 1.0, "per_task": None}
+    assert oci["per_task"]["bottom_burner"] == {"wins": 2, "losses": 1, "pairs": 3, "p": 1.0}
+    assert oci["per_task"]["microwave"] | {"p": 0} == {"wins": 0, "losses": 0, "pairs": 3, "p": 0}
+    no_abs = pairs["oci_no_abs[tiny]"]["moved/25"]
+    assert no_abs["plain"] | {"p": 0, "per_task": 0} == {"wins": 0, "losses": 2, "pairs": 6, "p": 0, "per_task": 0}
     # OCI's own variants are paired with OCI too, and plain is not paired again with OCI.
-    assert pairs["oci_no_abs[tiny]"]["moved/25"]["oci[tiny]"] | {"p": 0} == {"wins": 0, "losses": 3, "pairs": 6, "p": 0}
+    assert no_abs["oci[tiny]"] | {"p": 0, "per_task": 0} == {"wins": 0, "losses": 3, "pairs": 6, "p": 0, "per_task": 0}
     assert "plain" not in pairs
 
 

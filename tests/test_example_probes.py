@@ -373,27 +373,37 @@ def test_more_episodes_name_a_record_whose_checkpoint_is_not_here(tmp_path, monk
         more.check_extendable(FAR_RECORDS[0], record, 3, tmp_path / "out")
 
 
-def test_more_episodes_pair_each_row_with_plain_on_the_same_seed_task_and_episode(tmp_path):
-    more = _example("probe_more_episodes")
+def test_the_more_episodes_report_pairs_a_longer_record_with_plain_only_on_the_episodes_both_ran(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    records = {(r["cell"]["variant"], r["cell"]["seed"]): r for r in map(json.loads, map(Path.read_text, FAR_RECORDS))}
+    for task in records["oci", 1]["per_task"].values():  # as if OCI's seed 1 had been evaluated on 3 more episodes
+        task["successes"] += [True, True, True]
+    paths = [tmp_path / f"{variant}{seed}.json" for variant, seed in records]
+    for path, record in zip(paths, records.values(), strict=True):
+        path.write_text(json.dumps(record))
+    out = _example("probe_more_episodes").main(["--out", str(tmp_path / "out"), "--keep", *map(str, paths)])
 
-    def record(variant: str, seed: int, burner: list[bool], microwave: list[bool]) -> dict:
-        cell = {"variant": variant, "backend": None if variant == "plain" else "tiny", "layout": "far"}
-        per_task = {"bottom_burner": {"successes": burner}, "microwave": {"successes": microwave}}
-        return {"cell": {**cell, "view": "left", "demos": 25, "seed": seed}, "per_task": per_task, "eval_seed": 7}
-
-    table = more.paired_table(
-        [
-            record("oci", 0, [True, True], [False, True]),
-            record("plain", 0, [False, True], [True, True]),
-            record("oci", 1, [True, False, True], [True, True, True]),  # seed 1 was evaluated longer
-            record("plain", 1, [False, False, False], [True, False, True]),
+    def pairs(task: str) -> tuple[int, int]:  # plain's 20 episodes a task and seed against OCI's first 20
+        outcomes = [
+            (o, p)
+            for seed in (0, 1)
+            for o, p in zip(
+                records["oci", seed]["per_task"][task]["successes"][:20],
+                records["plain", seed]["per_task"][task]["successes"],
+                strict=True,
+            )
         ]
+        return sum(o and not p for o, p in outcomes), sum(p and not o for o, p in outcomes)
+
+    oci = json.loads((out / "results.json").read_text())["rows"]["oci[tiny]"]["columns"]["far/25"]
+    tasks = list(records["oci", 0]["per_task"])
+    assert oci["n_episodes"] == 2 * 20 * len(tasks) + 3 * len(tasks), "OCI's mean pools every episode it ran"
+    assert oci["paired"]["plain"]["pairs"] == 2 * 20 * len(tasks)
+    for task in tasks:
+        got = oci["paired"]["plain"]["per_task"][task]
+        assert (got["wins"], got["losses"]) == pairs(task), task
+    assert (oci["paired"]["plain"]["wins"], oci["paired"]["plain"]["losses"]) == tuple(
+        map(sum, zip(*map(pairs, tasks), strict=True))
     )
-    oci = table["oci[tiny] far/25"]
-    # Seed 0: OCI wins burner 0, loses microwave 0; seed 1: wins burner 0 and 2, and microwave 1.
-    assert (oci["all"]["wins"], oci["all"]["losses"]) == (4, 1)
-    assert (oci["microwave"]["wins"], oci["microwave"]["losses"]) == (1, 1)
-    assert oci["all"]["success"] == pytest.approx(100 * 8 / 10) and oci["all"]["seeds"] == [0, 1]
-    assert table["plain far/25"]["bottom_burner"]["success"] == pytest.approx(100 * 1 / 5)
-    more.draw(table, tmp_path / "results.png")
-    assert (tmp_path / "results.png").read_bytes().startswith(b"\x89PNG")
+    assert "20 to 23 evaluation episodes per task" in (out / "results.md").read_text()
+    assert (out / "results.png").read_bytes().startswith(b"\x89PNG")

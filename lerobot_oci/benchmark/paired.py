@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from typing import NamedTuple
 
 from lerobot_oci.benchmark.cells import Cell
 
@@ -22,14 +23,24 @@ def sign_test(wins: int, losses: int) -> float:
     return min(1.0, 2 * tail)
 
 
+class Episode(NamedTuple):
+    """One evaluation episode of a cell: two rows' episodes with equal keys started from the same kitchen."""
+
+    view: str
+    seed: int  # the training seed
+    eval_seed: int | None
+    task: str
+    index: int
+
+
 def episode_outcomes(records: list[dict]) -> dict:
-    """outcomes[row][column][(view, seed, eval_seed, task, episode)]: whether that episode succeeded."""
+    """outcomes[row][column][Episode]: whether that episode succeeded."""
     outcomes: dict = defaultdict(lambda: defaultdict(dict))
     for record in records:
         cell = Cell(**record["cell"])
         for task, result in record["per_task"].items():
             for episode, success in enumerate(result["successes"]):
-                key = (cell.view, cell.seed, record.get("eval_seed"), task, episode)
+                key = Episode(cell.view, cell.seed, record.get("eval_seed"), task, episode)
                 outcomes[cell.row][cell.column][key] = success
     return outcomes
 
@@ -39,10 +50,17 @@ def wins_and_losses(mine: dict, theirs: dict, episodes) -> tuple[int, int]:
     return sum(mine[k] and not theirs[k] for k in episodes), sum(theirs[k] and not mine[k] for k in episodes)
 
 
+def comparison(mine: dict, theirs: dict, episodes) -> dict:
+    """`wins` and `losses` of `mine` against `theirs` on `episodes`, how many `pairs` that was, the sign test's `p`."""
+    wins, losses = wins_and_losses(mine, theirs, episodes)
+    return {"wins": wins, "losses": losses, "pairs": len(episodes), "p": sign_test(wins, losses)}
+
+
 def paired(records: list[dict]) -> dict:
     """paired[row][column][reference]: `wins` (episodes only `row` succeeded on), `losses` (only the reference),
     `pairs` (episodes both ran: same view, training seed, evaluation seed, task and index) and the sign test's
-    `p`, for each reference in `REFERENCES` that ran in that column and is not `row` or a reference before it."""
+    `p`, over the column and `per_task`, for each reference in `REFERENCES` that ran in that column and is not
+    `row` or a reference before it."""
     outcomes = episode_outcomes(records)
     result: dict = defaultdict(lambda: defaultdict(dict))
     for row, columns in outcomes.items():
@@ -55,11 +73,7 @@ def paired(records: list[dict]) -> dict:
                 shared = episodes.keys() & theirs.keys()
                 if not shared:  # e.g. the reference has other training seeds there so far
                     continue
-                wins, losses = wins_and_losses(episodes, theirs, shared)
-                result[row][column][reference] = {
-                    "wins": wins,
-                    "losses": losses,
-                    "pairs": len(shared),
-                    "p": sign_test(wins, losses),
-                }
+                tasks = sorted({key.task for key in shared})
+                per_task = {t: comparison(episodes, theirs, [k for k in shared if k.task == t]) for t in tasks}
+                result[row][column][reference] = comparison(episodes, theirs, shared) | {"per_task": per_task}
     return result

@@ -87,6 +87,11 @@ def _variant(row: str) -> str:
     return row.split("[", 1)[0]
 
 
+def _in_variant_order(rows) -> list[str]:
+    """Rows as every table and the chart list them: by variant as `VARIANTS` lists them, then by backend."""
+    return sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r))
+
+
 def _label(row: str) -> str:
     backend = row[len(_variant(row)) :].strip("[]")
     return VARIANTS[_variant(row)].label + (f" (`{backend}`)" if backend else "")
@@ -115,6 +120,22 @@ def _p_value(p: float) -> str:
     return "p < 0.01" if p < 0.01 else f"p = {p:.2f}"
 
 
+def _pair(pair: dict | None) -> str:
+    return "–" if pair is None else f"{pair['wins']} / {pair['losses']} ({_p_value(pair['p'])})"
+
+
+def episode_counts(records: list[dict]) -> list[int]:
+    """The evaluation episodes per task the cells hold: the budget's, or more for a cell evaluated further."""
+    return sorted({len(task["successes"]) for record in records for task in record["per_task"].values()})
+
+
+def _episodes(counts: list[int]) -> str:
+    """`episode_counts` in words: "20", or "20 to 80" when some cells were evaluated further."""
+    if not counts:
+        return "no"
+    return str(counts[0]) if counts[0] == counts[-1] else f"{counts[0]} to {counts[-1]}"
+
+
 def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) -> list[str]:
     """Each row against `reference` on the same episodes (`paired.py`): only it / only the reference succeeded,
     and the sign test's p; no table when no row shares a column with the reference."""
@@ -128,30 +149,45 @@ def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) 
         f"| method | {heading} |",
         "|---" * (len(columns) + 1) + "|",
     ]
-    for row in sorted(compared, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
+    for row in _in_variant_order(compared):
         pairs = [rows[row]["columns"].get(column, {}).get("paired", {}).get(reference) for column in columns]
-        shown = [
-            "–" if pair is None else f"{pair['wins']} / {pair['losses']} ({_p_value(pair['p'])})" for pair in pairs
-        ]
-        lines.append(f"| {_label(row)} | {' | '.join(shown)} |")
+        lines.append(f"| {_label(row)} | {' | '.join(map(_pair, pairs))} |")
     return [*lines, ""]
 
 
-def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
+def _per_task_pairs(rows: dict, column: str, tasks: tuple[str, ...], reference: str) -> list[str]:
+    """One column's rows against `reference` task by task, as in `_paired_table`; none when no row has a pair."""
+    pairs = {r: rows[r]["columns"].get(column, {}).get("paired", {}).get(reference) for r in rows}
+    compared = _in_variant_order(r for r in rows if pairs[r])
+    if not compared:
+        return []
+    lines = [
+        f"Won / lost against {_label(reference)}, task by task:\n",
+        f"| method | {' | '.join(tasks)} |",
+        "|---" * (len(tasks) + 1) + "|",
+    ]
+    for row in compared:
+        lines.append(f"| {_label(row)} | {' | '.join(_pair(pairs[row]['per_task'].get(t)) for t in tasks)} |")
+    return [*lines, ""]
+
+
+def markdown(budget: Budget, rows: dict, skipped: dict[str, str], episodes_per_task: list[int]) -> str:
+    """The report's text; `episodes_per_task` as `episode_counts` gives it (a table pools what its cells hold)."""
     columns = _columns(budget)
+    episodes = _episodes(episodes_per_task)
     heading = " | ".join(f"{c.split('/')[0]}, {c.split('/')[1]} demos" for c in columns)
     lines = []
     if budget.noisy:
         lines.append(
             f"**Budget `{budget.name}`: a noisy, shortened run** ({_training(budget)}, "
-            f"{len(budget.seeds)} seed(s), {budget.eval_episodes} episodes per task); read differences against "
+            f"{len(budget.seeds)} seed(s), {episodes} episodes per task); read differences against "
             "the standard errors.\n"
         )
     lines.append(
         f"Success % (mean ± binomial standard error over the pooled episodes; sd: the spread of the seeds' means) "
         f"averaged over "
         f"{len(budget.tasks)} tasks, views {', '.join(budget.views)}, seeds {', '.join(map(str, budget.seeds))}; "
-        f"{budget.eval_episodes} evaluation episodes per task and cell. The MLLM backend is named in each row.\n"
+        f"{episodes} evaluation episodes per task and cell. The MLLM backend is named in each row.\n"
     )
     for table, title in TABLES.items():
         own = [r for r in rows if VARIANTS[_variant(r)].table == table]
@@ -164,7 +200,7 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
             f"| method | {heading} | paper (10 / 25 demos) |",
             "|---" * (len(columns) + 2) + "|",
         ]
-        for row in sorted(table_rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
+        for row in _in_variant_order(table_rows):
             cells = [rows[row]["columns"].get(c) for c in columns]
             shown = [_success(c, tuple(budget.seeds)) for c in cells]
             paper = PAPER.get(_variant(row))
@@ -183,7 +219,7 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
             f"| method | {' | '.join(budget.tasks)} | box sensitivity |",
             "|---" * (len(budget.tasks) + 2) + "|",
         ]
-        for row in sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r)):
+        for row in _in_variant_order(rows):
             if column not in rows[row]["columns"]:
                 continue
             tasks = rows[row]["per_task"][column]
@@ -192,6 +228,8 @@ def markdown(budget: Budget, rows: dict, skipped: dict[str, str]) -> str:
             shown.append("–" if sensitivity is None else f"{sensitivity:.3f}")
             lines.append(f"| {_label(row)} | {' | '.join(shown)} |")
         lines.append("")
+        for reference in REFERENCES:
+            lines += _per_task_pairs(rows, column, budget.tasks, reference)
     if skipped:
         lines.append("Not run: " + "; ".join(f"`{k}` ({v})" for k, v in sorted(skipped.items())) + "\n")
     return "\n".join(lines)
@@ -228,7 +266,7 @@ def chart(budget: Budget, rows: dict, path: Path) -> None:
 
     columns = _columns(budget)
     panels = [(c, v) for c in columns for v in budget.views]
-    ordered = sorted(rows, key=lambda r: (list(VARIANTS).index(_variant(r)), r))
+    ordered = _in_variant_order(rows)
     colours = {row: f"C{i % 10}" for i, row in enumerate(ordered)}
     fig, axes = plt.subplots(len(panels) + 1, 1, figsize=(11, 3.2 * (len(panels) + 1)), squeeze=False)
 
@@ -312,7 +350,9 @@ def write_report(
         "performance": performance,
     }
     (out / "results.json").write_text(json.dumps(report, indent=1))
-    text = markdown(budget, rows, skipped) + (f"\n{performance_markdown(performance)}" if performance else "")
+    text = markdown(budget, rows, skipped, episode_counts(records))
+    if performance:
+        text += f"\n{performance_markdown(performance)}"
     (out / "results.md").write_text(text)
     if rows:
         chart(budget, rows, out / "results.png")
