@@ -3,7 +3,8 @@ actions when it is there, and only then, and scores the demonstrator's box sensi
 sorts failures by how far the joint got; `probe_long_tasks.py` records the demonstrations with the remedy it is
 given, in the layout it is given; `probe_offset_success.py` finds the offsets lerobot-eval's episodes start with
 and splits their outcomes by them; `report_probes.py` reports probe cells together only when they compare;
-`probe_more_episodes.py` evaluates a cell further from the seed after its last episode and pairs the rows."""
+`probe_more_episodes.py` evaluates a cell further from the seed after its last episode and pairs the rows;
+`pair_records.py` pairs two sets of records episode by episode, each record with the other set's of its seed."""
 
 from __future__ import annotations
 
@@ -407,3 +408,63 @@ def test_the_more_episodes_report_pairs_a_longer_record_with_plain_only_on_the_e
     )
     assert "20 to 23 evaluation episodes per task" in (out / "results.md").read_text()
     assert (out / "results.png").read_bytes().startswith(b"\x89PNG")
+
+
+def _cell_record(path: Path, seed: int, per_task: dict[str, list[bool]], layout: str = "fixed") -> Path:
+    """A finished cell's record as the runner writes it, with the outcomes it is given."""
+    cell = {"variant": "plain", "backend": None, "layout": layout, "view": "left", "demos": 25, "seed": seed}
+    per_task_record = {task: {"successes": successes} for task, successes in per_task.items()}
+    path.write_text(json.dumps({"key": path.stem, "cell": cell, "eval_seed": 10_000_000, "per_task": per_task_record}))
+    return path
+
+
+def test_paired_records_count_only_the_episodes_both_sets_ran_for_the_same_seed_and_task(tmp_path):
+    T, F = True, False
+    mine = [
+        _cell_record(tmp_path / "mine0.json", 0, {"microwave": [T, T, F, F], "bottom_burner": [T, F]}),
+        _cell_record(tmp_path / "mine1.json", 1, {"microwave": [T, T, T, T]}),
+    ]
+    theirs = [
+        _cell_record(tmp_path / "theirs0.json", 0, {"microwave": [T, F, T, F], "bottom_burner": [F, F]}),
+        _cell_record(tmp_path / "theirs1.json", 1, {"microwave": [F, F, F, F, T]}),  # its 5th episode has no pair
+        _cell_record(tmp_path / "theirs2.json", 2, {"microwave": [T, T, T, T]}),  # a seed mine lacks pairs nothing
+    ]
+    pairs = _example("pair_records").main(["--mine", *map(str, mine), "--theirs", *map(str, theirs)])
+    # microwave: seed 0 won episode 1, lost episode 2; seed 1 won all four. The burner: seed 0 won episode 0.
+    assert {k: pairs["microwave"][k] for k in ("wins", "losses", "pairs", "mine", "theirs")} == {
+        "wins": 5,
+        "losses": 1,
+        "pairs": 8,
+        "mine": 75.0,
+        "theirs": 25.0,
+    }
+    assert (pairs["bottom_burner"]["wins"], pairs["bottom_burner"]["losses"], pairs["bottom_burner"]["pairs"]) == (
+        1,
+        0,
+        2,
+    )
+    assert (pairs["all"]["wins"], pairs["all"]["losses"], pairs["all"]["pairs"]) == (6, 1, 10)
+    assert pairs["all"]["p"] == pytest.approx(2 * (1 + 7) / 2**7)  # two-sided: P(at most 1 of 7 at even odds) x 2
+
+
+@pytest.mark.parametrize(
+    ("theirs_seed", "theirs_layout", "written", "message"),
+    [
+        (0, "moved", None, r"evaluated in layouts \['fixed', 'moved'\]"),
+        (1, "fixed", None, "share no episode"),
+        (0, "fixed", '{"per_task": {}}', r"theirs\.json is not a cell record"),
+    ],
+)
+def test_paired_records_refuse_sets_that_do_not_pair(tmp_path, theirs_seed, theirs_layout, written, message):
+    mine = _cell_record(tmp_path / "mine.json", 0, {"microwave": [True, False]})
+    theirs = _cell_record(tmp_path / "theirs.json", theirs_seed, {"microwave": [False, True]}, theirs_layout)
+    if written is not None:
+        theirs.write_text(written)
+    with pytest.raises(SystemExit, match=message):
+        _example("pair_records").main(["--mine", str(mine), "--theirs", str(theirs)])
+
+
+def test_paired_records_refuse_two_records_of_one_seed_in_a_set(tmp_path):
+    record = _cell_record(tmp_path / "mine.json", 0, {"microwave": [True]})
+    with pytest.raises(SystemExit, match="repeats episodes of another record in its set"):
+        _example("pair_records").main(["--mine", str(record), str(record), "--theirs", str(record)])

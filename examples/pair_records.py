@@ -1,0 +1,98 @@
+"""Two sets of cell records compared episode by episode: a probe against the grid's cells of the same training
+seeds (120 epochs against the grid's 60, say), where the benchmark's report pairs rows of one budget only.
+
+    .venv/bin/python examples/pair_records.py \\
+        --mine examples/results/probe_long_tasks/plain_fixed5_e120-seed{0,1}.json \\
+        --theirs examples/results/benchmark_standard_cells/plain-none-fixed-left-25demos-seed{0,1}.json
+
+Every cell is evaluated from the same seeds, so a task's episode i starts from the same kitchen in both sets; an
+episode pairs with the other set's episode of the same view, training seed, evaluation seed, task and index
+(`paired.Episode`), so each record meets the other set's record of its own training seed. Prints each task's
+success in both sets over the paired episodes and the won / lost counts with the sign test's p; `--json` writes
+them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lerobot_oci.benchmark.cells import Cell
+from lerobot_oci.benchmark.paired import Episode, comparison, episode_outcomes
+
+
+def outcomes(paths: list[Path]) -> tuple[dict[Episode, bool], set[str]]:
+    """The records' episodes (whether each succeeded) and the layouts they were evaluated in."""
+    episodes: dict[Episode, bool] = {}
+    layouts = set()
+    for path in paths:
+        try:
+            record = json.loads(path.read_text())
+            layouts.add(Cell(**record["cell"]).layout)
+            (columns,) = episode_outcomes([record]).values()  # one record is one row ...
+        except (OSError, ValueError, KeyError, TypeError) as error:  # unreadable, not JSON, or not a cell's record
+            raise SystemExit(
+                f"pair_records: {path} is not a cell record ({error!r}); give OUT/cells/<cell>.json files"
+            ) from None
+        (own,) = columns.values()  # ... in one column
+        if own.keys() & episodes.keys():  # e.g. two records of one training seed: which episode counts is unclear
+            raise SystemExit(f"pair_records: {path} repeats episodes of another record in its set; give one per seed")
+        episodes |= own
+    return episodes, layouts
+
+
+def pair(mine: dict[Episode, bool], theirs: dict[Episode, bool]) -> dict:
+    """Per task and over `all`: both sets' success (%) on the episodes they share, and `comparison`'s won / lost."""
+    shared = mine.keys() & theirs.keys()
+    if not shared:
+        raise SystemExit(
+            "pair_records: the two sets share no episode; they need records of the same training seeds, views and "
+            "evaluation seeds"
+        )
+    tasks = dict.fromkeys(k.task for k in mine if k in shared)  # in the records' own task order
+    groups = {task: [k for k in shared if k.task == task] for task in tasks}
+    groups["all"] = list(shared)
+    return {
+        name: {
+            "mine": 100 * sum(mine[k] for k in keys) / len(keys),
+            "theirs": 100 * sum(theirs[k] for k in keys) / len(keys),
+        }
+        | comparison(mine, theirs, keys)
+        for name, keys in groups.items()
+    }
+
+
+def _p_value(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def table(pairs: dict) -> str:
+    lines = ["| task | mine % | theirs % | won / lost | p | pairs |", "|---|---|---|---|---|---|"]
+    for name, figures in pairs.items():
+        lines.append(
+            f"| {name} | {figures['mine']:.1f} | {figures['theirs']:.1f} | {figures['wins']} / {figures['losses']} "
+            f"| {_p_value(figures['p'])} | {figures['pairs']} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--mine", type=Path, nargs="+", required=True, help="cell records, one per training seed")
+    parser.add_argument("--theirs", type=Path, nargs="+", required=True, help="the records to pair them with")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
+    args = parser.parse_args(argv)
+    (mine, mine_layouts), (theirs, their_layouts) = outcomes(args.mine), outcomes(args.theirs)
+    # the episodes' keys hold no layout, and another layout starts its episodes from other kitchens
+    if len(layouts := mine_layouts | their_layouts) > 1:
+        raise SystemExit(f"pair_records: the records were evaluated in layouts {sorted(layouts)}; pair one layout")
+    pairs = pair(mine, theirs)
+    print(table(pairs))
+    if args.json:
+        args.json.write_text(json.dumps(pairs, indent=1))
+    return pairs
+
+
+if __name__ == "__main__":
+    main()
