@@ -4,7 +4,8 @@ sorts failures by how far the joint got; `probe_long_tasks.py` records the demon
 given, in the layout it is given; `probe_offset_success.py` finds the offsets lerobot-eval's episodes start with
 and splits their outcomes by them; `report_probes.py` reports probe cells together only when they compare;
 `probe_more_episodes.py` evaluates a cell further from the seed after its last episode and pairs the rows;
-`pair_records.py` pairs two sets of records episode by episode, each record with the other set's of its seed."""
+`pair_records.py` pairs two sets of records episode by episode, each record with the other set's of its seed;
+`probe_embedding_swap.py` swaps each frame's embedding with one of its own task from another episode only."""
 
 from __future__ import annotations
 
@@ -468,3 +469,14 @@ def test_paired_records_refuse_two_records_of_one_seed_in_a_set(tmp_path):
     record = _cell_record(tmp_path / "mine.json", 0, {"microwave": [True]})
     with pytest.raises(SystemExit, match="repeats episodes of another record in its set"):
         _example("pair_records").main(["--mine", str(record), str(record), "--theirs", str(record)])
+
+
+def test_an_embedding_is_swapped_only_with_one_of_its_own_task_from_another_episode():
+    episodes = np.array([0, 0, 1, 2, 2, 3])
+    tasks = np.array([7, 7, 7, 8, 8, 9])  # task 7 in episodes 0-1, task 8 in episode 2 only, task 9 once
+    partners = _example("probe_embedding_swap").swap_partners(episodes, tasks)
+    for frame, partner in enumerate(partners):
+        if tasks[frame] == 7:
+            assert tasks[partner] == 7 and episodes[partner] != episodes[frame], frame
+        else:  # no other episode of its task: nothing to swap with
+            assert partner == -1, frame
