@@ -5,7 +5,8 @@ is nearly one string per task, but the embedding differs in every episode, so it
 On frames of the checkpoint's training data this gives each frame the embedding of another training episode
 of the same task (the frame, its state and its text unchanged) and reports the mean change of the action over
 the spread of the actions across the frames, as `sensitivity.py` does for the boxes. Near 0: the policy treats
-the embeddings of one task alike; rising with the epochs: it keys its actions to them.
+the embeddings of one task alike; rising with the epochs: it keys its actions to them. The control gives each
+frame an embedding of another task: how far the feature-reuse path moves the action at all.
 
     RUN=outputs/probe_long_tasks/oci_fixed5_e120/runs/oci-tiny-fixed-left-25demos-seed0/train/checkpoints
     .venv/bin/python examples/probe_embedding_swap.py $RUN/005000/pretrained_model $RUN/last/pretrained_model \\
@@ -27,30 +28,28 @@ from lerobot_oci.benchmark.sensitivity import action_spread, load_trained_policy
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
 
 
-def swap_partners(episodes: np.ndarray, tasks: np.ndarray) -> np.ndarray:
-    """For each frame, the position of a frame of the same task from another episode (the next such frame in
-    order, wrapping round), or -1 where its task has frames of one episode only."""
+def swap_partners(episodes: np.ndarray, tasks: np.ndarray, same_task: bool = True) -> np.ndarray:
+    """For each frame, the position of the next frame in order (wrapping round) of the same task from another
+    episode, or with `same_task=False` of another task (the control: an embedding the path should react to);
+    -1 where there is none."""
     partners = np.full(len(episodes), -1)
-    for task in np.unique(tasks):
-        same = np.flatnonzero(tasks == task)
-        for k, i in enumerate(same):
-            others = [j for j in np.roll(same, -k - 1) if episodes[j] != episodes[i]]
-            partners[i] = others[0] if others else -1
+    for i in range(len(episodes)):
+        order = np.roll(np.arange(len(episodes)), -i - 1)
+        fits = [j for j in order if (tasks[j] == tasks[i]) == same_task and episodes[j] != episodes[i]]
+        partners[i] = fits[0] if fits else -1
     return partners
 
 
-def measure(checkpoint: Path, frames: int, seed: int = 0) -> dict:
-    trained = load_trained_policy(checkpoint)
-    if trained is None or not trained.policy.config.use_feature_reuse:
-        raise SystemExit(f"{checkpoint}: no feature reuse, so no embedding to swap; give an OCI checkpoint")
-    rows = np.random.default_rng(seed).choice(len(trained.frame_index), size=frames, replace=False)
-    items = [trained.dataset[int(i)] for i in rows]
+def swap_sensitivity(trained, items: list[dict], same_task: bool) -> dict:
+    """The mean change of the first action when each frame's embedding is its partner's, over the actions' spread."""
     partners = swap_partners(
-        np.array([int(item["episode_index"]) for item in items]), np.array([int(item["task_index"]) for item in items])
+        np.array([int(item["episode_index"]) for item in items]),
+        np.array([int(item["task_index"]) for item in items]),
+        same_task,
     )
     kept = partners >= 0
     batch = trained.preprocessor(torch.utils.data.default_collate([items[i] for i in np.flatnonzero(kept)]))
-    # positions among the kept frames of each kept frame's partner (a partner is always kept: it has one too)
+    # each kept frame's partner among the kept frames (a partner is always kept: the frame is a partner for it)
     position = np.cumsum(kept) - 1
     swapped = {**batch, OBS_MLLM_EMBEDDING: batch[OBS_MLLM_EMBEDDING][position[partners[kept]]]}
     policy = trained.policy
@@ -59,7 +58,16 @@ def measure(checkpoint: Path, frames: int, seed: int = 0) -> dict:
     policy.reset()
     swapped_actions = policy.predict_action_chunk(swapped)[:, 0]
     change = (swapped_actions - actions).norm(dim=-1).mean()
-    return {"embedding_swap_sensitivity": float(change / action_spread(actions)), "frames": int(kept.sum())}
+    return {"sensitivity": float(change / action_spread(actions)), "frames": int(kept.sum())}
+
+
+def measure(checkpoint: Path, frames: int, seed: int = 0) -> dict:
+    trained = load_trained_policy(checkpoint)
+    if trained is None or not trained.policy.config.use_feature_reuse:
+        raise SystemExit(f"{checkpoint}: no feature reuse, so no embedding to swap; give an OCI checkpoint")
+    rows = np.random.default_rng(seed).choice(len(trained.frame_index), size=frames, replace=False)
+    items = [trained.dataset[int(i)] for i in rows]
+    return {"same_task": swap_sensitivity(trained, items, True), "other_task": swap_sensitivity(trained, items, False)}
 
 
 def main() -> None:
@@ -72,12 +80,13 @@ def main() -> None:
     if missing:
         raise SystemExit(f"no config.json in {', '.join(missing)}: give .../checkpoints/last/pretrained_model folders")
     rows = []
-    print("| checkpoint | frames | embedding-swap sensitivity |\n|---|---|---|")
+    print("| checkpoint | frames | same task, other episode | other task (control) |\n|---|---|---|---|")
     with torch.no_grad():
         for checkpoint in args.checkpoints:
             figures = measure(checkpoint, args.frames)
             rows.append({"checkpoint": str(checkpoint), **figures})
-            print(f"| {checkpoint} | {figures['frames']} | {figures['embedding_swap_sensitivity']:.3f} |")
+            same, other = figures["same_task"], figures["other_task"]
+            print(f"| {checkpoint} | {same['frames']} | {same['sensitivity']:.4f} | {other['sensitivity']:.4f} |")
     if args.json:
         args.json.write_text(json.dumps({**provenance(), "rows": rows}, indent=1))
 
