@@ -25,16 +25,26 @@ from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, load_trained_polic
 FRAME_POOLS = {"all": None, "approach": APPROACH_STEPS, "first_step": 1}  # name -> each episode's first steps
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def checkpoint_parser(description: str, frames: int) -> argparse.ArgumentParser:
+    """The arguments every checkpoint probe takes: the checkpoints, how many frames, and a JSON to write."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoints", type=Path, nargs="+", help="pretrained_model folders of OCI cells")
-    parser.add_argument("--shifts", type=float, nargs="+", default=[0.03])
-    parser.add_argument("--frames", type=int, default=64)
+    parser.add_argument("--frames", type=int, default=frames)
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
-    args = parser.parse_args()
-    missing = [str(c) for c in args.checkpoints if not (c / "config.json").is_file()]
+    return parser
+
+
+def check_checkpoints(checkpoints: list[Path]) -> None:
+    missing = [str(c) for c in checkpoints if not (c / "config.json").is_file()]
     if missing:
         raise SystemExit(f"no config.json in {', '.join(missing)}: give .../checkpoints/last/pretrained_model folders")
+
+
+def main() -> None:
+    parser = checkpoint_parser(__doc__, frames=64)
+    parser.add_argument("--shifts", type=float, nargs="+", default=[0.03])
+    args = parser.parse_args()
+    check_checkpoints(args.checkpoints)
     rows = []
     print("| checkpoint | shift | all frames | approach | first step |")
     print("|---|---|---|---|---|")

@@ -15,12 +15,12 @@ frame an embedding of another task: how far the feature-reuse path moves the act
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from probe_box_sensitivity import check_checkpoints, checkpoint_parser
 
 import lerobot_policy_oci  # noqa: F401  (registers the oci policy type with LeRobot)
 from lerobot_oci.benchmark.provenance import provenance
@@ -71,14 +71,8 @@ def measure(checkpoint: Path, frames: int, seed: int = 0) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoints", type=Path, nargs="+", help="pretrained_model folders of OCI cells")
-    parser.add_argument("--frames", type=int, default=256)
-    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
-    args = parser.parse_args()
-    missing = [str(c) for c in args.checkpoints if not (c / "config.json").is_file()]
-    if missing:
-        raise SystemExit(f"no config.json in {', '.join(missing)}: give .../checkpoints/last/pretrained_model folders")
+    args = checkpoint_parser(__doc__, frames=256).parse_args()
+    check_checkpoints(args.checkpoints)
     rows = []
     print("| checkpoint | frames | same task, other episode | other task (control) |\n|---|---|---|---|")
     with torch.no_grad():

@@ -471,7 +471,10 @@ def test_paired_records_refuse_two_records_of_one_seed_in_a_set(tmp_path):
         _example("pair_records").main(["--mine", str(record), str(record), "--theirs", str(record)])
 
 
-def test_an_embedding_is_swapped_only_with_one_of_its_own_task_from_another_episode_or_for_the_control_another_task():
+def test_an_embedding_is_swapped_only_with_one_of_its_own_task_from_another_episode_or_for_the_control_another_task(
+    monkeypatch,
+):
+    monkeypatch.syspath_prepend(str(EXAMPLES))  # it shares the checkpoint arguments of probe_box_sensitivity.py
     episodes = np.array([0, 0, 1, 2, 2, 3])
     tasks = np.array([7, 7, 7, 8, 8, 9])  # task 7 in episodes 0-1, task 8 in episode 2 only, task 9 once
     swap = _example("probe_embedding_swap").swap_partners
