@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> Path:
             f"probe_more_episodes: {len(failed)} evaluation(s) failed (a rerun evaluates only those):\n"
             + "\n".join(failed)
         )
-    extended = {extended_path(args.out, r["key"]): r for r in to_extend.values()}
+    extended = [extended_path(args.out, r["key"]) for r in to_extend.values()]
     report({path: json.loads(path.read_text()) for path in [*extended, *args.keep]}, args.out)
     print((args.out / "results.md").read_text())
     return args.out
