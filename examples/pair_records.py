@@ -7,7 +7,8 @@ seeds (120 epochs against the grid's 60, say), where the benchmark's report pair
 
 Every cell is evaluated from the same seeds, so a task's episode i starts from the same kitchen in both sets; an
 episode pairs with the other set's episode of the same view, training seed, evaluation seed, task and index
-(`paired.Episode`), so each record meets the other set's record of its own training seed. Prints each task's
+(`paired.Episode`), so each record meets the other set's record of its own training seed; the records must have
+been evaluated with the same `--env.*` flags (layout, image size, views) but for the tasks. Prints each task's
 success in both sets over the paired episodes and the won / lost counts with the sign test's p; `--json` writes
 them too.
 """
@@ -18,20 +19,29 @@ import argparse
 import json
 from pathlib import Path
 
-from lerobot_oci.benchmark.cells import Cell
 from lerobot_oci.benchmark.paired import Episode, comparison, episode_outcomes
 
 
-def outcomes(paths: list[Path]) -> tuple[dict[Episode, bool], set[str]]:
-    """The records' episodes (whether each succeeded) and the layouts they were evaluated in."""
+def environment(record: dict) -> frozenset[str]:
+    """The `--env.*` flags a record was evaluated with, its tasks left out: the layout, the image size and the
+    views, none of which the episodes' keys hold, and each of which starts or renders the episodes differently."""
+    return frozenset(
+        flag
+        for flag in record["commands"]["eval"].split()
+        if flag.startswith("--env.") and not flag.startswith("--env.task=")
+    )
+
+
+def outcomes(paths: list[Path]) -> tuple[dict[Episode, bool], set[frozenset[str]]]:
+    """The records' episodes (whether each succeeded) and the environments they were evaluated in."""
     episodes: dict[Episode, bool] = {}
-    layouts = set()
+    environments = set()
     for path in paths:
         try:
             record = json.loads(path.read_text())
-            layouts.add(Cell(**record["cell"]).layout)
+            environments.add(environment(record))
             (columns,) = episode_outcomes([record]).values()  # one record is one row ...
-        except (OSError, ValueError, KeyError, TypeError) as error:  # unreadable, not JSON, or not a cell's record
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:  # unreadable, or not a record
             raise SystemExit(
                 f"pair_records: {path} is not a cell record ({error!r}); give OUT/cells/<cell>.json files"
             ) from None
@@ -39,7 +49,7 @@ def outcomes(paths: list[Path]) -> tuple[dict[Episode, bool], set[str]]:
         if own.keys() & episodes.keys():  # e.g. two records of one training seed: which episode counts is unclear
             raise SystemExit(f"pair_records: {path} repeats episodes of another record in its set; give one per seed")
         episodes |= own
-    return episodes, layouts
+    return episodes, environments
 
 
 def pair(mine: dict[Episode, bool], theirs: dict[Episode, bool]) -> dict:
@@ -83,10 +93,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--theirs", type=Path, nargs="+", required=True, help="the records to pair them with")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
-    (mine, mine_layouts), (theirs, their_layouts) = outcomes(args.mine), outcomes(args.theirs)
-    # the episodes' keys hold no layout, and another layout starts its episodes from other kitchens
-    if len(layouts := mine_layouts | their_layouts) > 1:
-        raise SystemExit(f"pair_records: the records were evaluated in layouts {sorted(layouts)}; pair one layout")
+    (mine, mine_environments), (theirs, their_environments) = outcomes(args.mine), outcomes(args.theirs)
+    if len(environments := mine_environments | their_environments) > 1:
+        differing = sorted(frozenset.union(*environments) - frozenset.intersection(*environments))
+        raise SystemExit(
+            f"pair_records: the records were evaluated in different environments ({', '.join(differing)}); "
+            "pair records of one layout, image size and view"
+        )
     pairs = pair(mine, theirs)
     print(table(pairs))
     if args.json:

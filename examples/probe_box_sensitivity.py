@@ -20,7 +20,12 @@ from pathlib import Path
 
 import lerobot_policy_oci  # noqa: F401  (registers the oci policy type with LeRobot)
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, load_trained_policy, measure_box_sensitivity
+from lerobot_oci.benchmark.sensitivity import (
+    APPROACH_STEPS,
+    carries_boxes,
+    load_trained_policy,
+    measure_box_sensitivity,
+)
 
 FRAME_POOLS = {"all": None, "approach": APPROACH_STEPS, "first_step": 1}  # name -> each episode's first steps
 
@@ -49,9 +54,9 @@ def main() -> None:
     print("| checkpoint | shift | all frames | approach | first step |")
     print("|---|---|---|---|---|")
     for checkpoint in args.checkpoints:
-        trained = load_trained_policy(checkpoint)  # once per checkpoint, for every shift and frame pool
-        if trained is None:
+        if not carries_boxes(checkpoint):
             raise SystemExit(f"{checkpoint}: its instructions carry no boxes; give an OCI checkpoint")
+        trained = load_trained_policy(checkpoint)  # once per checkpoint, for every shift and frame pool
         for shift in args.shifts:
             figures = {
                 name: measure_box_sensitivity(trained, args.frames, shift, first_steps=steps)

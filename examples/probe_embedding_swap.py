@@ -40,34 +40,34 @@ def swap_partners(episodes: np.ndarray, tasks: np.ndarray, same_task: bool = Tru
     return partners
 
 
-def swap_sensitivity(trained, items: list[dict], same_task: bool) -> dict:
-    """The mean change of the first action when each frame's embedding is its partner's, over the actions' spread."""
-    partners = swap_partners(
-        np.array([int(item["episode_index"]) for item in items]),
-        np.array([int(item["task_index"]) for item in items]),
-        same_task,
-    )
+def swap_sensitivity(policy, batch: dict, actions: torch.Tensor, partners: np.ndarray) -> dict:
+    """The mean change of the first action when each frame with a partner takes its partner's embedding, over
+    the spread of the unswapped `actions` across all the frames."""
     kept = partners >= 0
-    batch = trained.preprocessor(torch.utils.data.default_collate([items[i] for i in np.flatnonzero(kept)]))
-    # each kept frame's partner among the kept frames (a partner is always kept: the frame is a partner for it)
-    position = np.cumsum(kept) - 1
-    swapped = {**batch, OBS_MLLM_EMBEDDING: batch[OBS_MLLM_EMBEDDING][position[partners[kept]]]}
-    policy = trained.policy
+    own = np.arange(len(partners))
+    swapped = {**batch, OBS_MLLM_EMBEDDING: batch[OBS_MLLM_EMBEDDING][np.where(kept, partners, own)]}
     policy.reset()  # the text features are cached per episode; the texts are the same in both passes
-    actions = policy.predict_action_chunk(batch)[:, 0]
-    policy.reset()
     swapped_actions = policy.predict_action_chunk(swapped)[:, 0]
-    change = (swapped_actions - actions).norm(dim=-1).mean()
+    change = (swapped_actions - actions)[kept].norm(dim=-1).mean()
     return {"sensitivity": float(change / action_spread(actions)), "frames": int(kept.sum())}
 
 
 def measure(checkpoint: Path, frames: int, seed: int = 0) -> dict:
+    """Both swaps on the same `frames` frames of the checkpoint's training data, against one unswapped pass."""
     trained = load_trained_policy(checkpoint)
-    if trained is None or not trained.policy.config.use_feature_reuse:
+    if not trained.policy.config.use_feature_reuse:
         raise SystemExit(f"{checkpoint}: no feature reuse, so no embedding to swap; give an OCI checkpoint")
     rows = np.random.default_rng(seed).choice(len(trained.frame_index), size=frames, replace=False)
     items = [trained.dataset[int(i)] for i in rows]
-    return {"same_task": swap_sensitivity(trained, items, True), "other_task": swap_sensitivity(trained, items, False)}
+    episodes = np.array([int(item["episode_index"]) for item in items])
+    tasks = np.array([int(item["task_index"]) for item in items])
+    batch = trained.preprocessor(torch.utils.data.default_collate(items))
+    trained.policy.reset()
+    actions = trained.policy.predict_action_chunk(batch)[:, 0]
+    return {
+        name: swap_sensitivity(trained.policy, batch, actions, swap_partners(episodes, tasks, same_task))
+        for name, same_task in (("same_task", True), ("other_task", False))
+    }
 
 
 def main() -> None:

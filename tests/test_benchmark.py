@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_MLLM, tiny_config_kwargs
 
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
@@ -17,7 +18,7 @@ from lerobot_oci.benchmark.paired import paired, sign_test
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, bar_positions, episode_counts, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
-from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, box_offset, frame_pool, shift_boxes
+from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS, box_offset, carries_boxes, frame_pool, shift_boxes
 
 TINY_POLICY = (
     "--policy.image_encoder=resnet18",
@@ -364,6 +365,23 @@ def test_the_approach_is_each_episodes_first_ten_frames():
     assert frame_pool(frame_index, first_steps=APPROACH_STEPS).tolist() == [*range(10), *range(30, 40)]
     assert frame_pool(frame_index, first_steps=1).tolist() == [0, 30], "each episode's first frame"
     assert frame_pool(frame_index).tolist() == list(range(42))
+
+
+def test_only_a_checkpoint_whose_instructions_carry_boxes_gets_a_box_sensitivity(tmp_path, tiny_t5):
+    """The box check reads the saved config alone, so a probe that needs no boxes (the embedding swap) can still
+    load an `oci_no_abs` checkpoint."""
+    import lerobot_policy_oci  # noqa: F401  (registers the oci policy type, which the saved config names)
+    from lerobot_oci.configuration_oci import OCIConfig
+
+    variants = {
+        "oci": (TINY_MLLM, True),
+        "plain": ({}, False),
+        "no_abs": ({**TINY_MLLM, "use_absolute_position": False}, False),
+        "no_rel": ({**TINY_MLLM, "use_relative_position": False}, True),
+    }
+    for name, (overrides, expected) in variants.items():
+        OCIConfig(**{**tiny_config_kwargs(tiny_t5), **overrides}).save_pretrained(tmp_path / name)
+        assert carries_boxes(tmp_path / name) is expected, name
 
 
 @pytest.mark.slow

@@ -411,11 +411,17 @@ def test_the_more_episodes_report_pairs_a_longer_record_with_plain_only_on_the_e
     assert (out / "results.png").read_bytes().startswith(b"\x89PNG")
 
 
-def _cell_record(path: Path, seed: int, per_task: dict[str, list[bool]], layout: str = "fixed") -> Path:
-    """A finished cell's record as the runner writes it, with the outcomes it is given."""
-    cell = {"variant": "plain", "backend": None, "layout": layout, "view": "left", "demos": 25, "seed": seed}
+FIXED_128 = {"layout_noise": "0.0", "image_size": "128"}
+
+
+def _cell_record(path: Path, seed: int, per_task: dict[str, list[bool]], env: dict[str, str] = FIXED_128) -> Path:
+    """A finished cell's record as the runner writes it, with the outcomes and the `--env.*` flags it is given."""
+    cell = {"variant": "plain", "backend": None, "layout": "fixed", "view": "left", "demos": 25, "seed": seed}
     per_task_record = {task: {"successes": successes} for task, successes in per_task.items()}
-    path.write_text(json.dumps({"key": path.stem, "cell": cell, "eval_seed": 10_000_000, "per_task": per_task_record}))
+    flags = " ".join(f"--env.{name}={value}" for name, value in {"task": ",".join(per_task), **env}.items())
+    commands = {"eval": f"lerobot-eval --env.type=kitchen {flags} --seed=10000000"}
+    record = {"key": path.stem, "cell": cell, "eval_seed": 10_000_000, "per_task": per_task_record}
+    path.write_text(json.dumps({**record, "commands": commands}))
     return path
 
 
@@ -449,16 +455,17 @@ def test_paired_records_count_only_the_episodes_both_sets_ran_for_the_same_seed_
 
 
 @pytest.mark.parametrize(
-    ("theirs_seed", "theirs_layout", "written", "message"),
+    ("theirs_seed", "theirs_env", "written", "message"),
     [
-        (0, "moved", None, r"evaluated in layouts \['fixed', 'moved'\]"),
-        (1, "fixed", None, "share no episode"),
-        (0, "fixed", '{"per_task": {}}', r"theirs\.json is not a cell record"),
+        (0, {**FIXED_128, "layout_noise": "0.05"}, None, "--env.layout_noise=0.0, --env.layout_noise=0.05"),
+        (0, {**FIXED_128, "image_size": "96"}, None, "--env.image_size=128, --env.image_size=96"),
+        (1, FIXED_128, None, "share no episode"),
+        (0, FIXED_128, '{"per_task": {}}', r"theirs\.json is not a cell record"),
     ],
 )
-def test_paired_records_refuse_sets_that_do_not_pair(tmp_path, theirs_seed, theirs_layout, written, message):
+def test_paired_records_refuse_sets_that_do_not_pair(tmp_path, theirs_seed, theirs_env, written, message):
     mine = _cell_record(tmp_path / "mine.json", 0, {"microwave": [True, False]})
-    theirs = _cell_record(tmp_path / "theirs.json", theirs_seed, {"microwave": [False, True]}, theirs_layout)
+    theirs = _cell_record(tmp_path / "theirs.json", theirs_seed, {"microwave": [False, True]}, theirs_env)
     if written is not None:
         theirs.write_text(written)
     with pytest.raises(SystemExit, match=message):

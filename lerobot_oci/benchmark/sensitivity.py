@@ -79,16 +79,22 @@ class TrainedPolicy:
     frame_index: np.ndarray
 
 
-def load_trained_policy(checkpoint: Path) -> TrainedPolicy | None:
-    """The checkpoint with its training data (None for a policy whose instructions carry no boxes)."""
+def carries_boxes(checkpoint: Path) -> bool:
+    """Whether the checkpoint's instructions carry boxes: a box sensitivity is defined for it."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    return bool(config.augment_instruction and config.use_absolute_position)
+
+
+def load_trained_policy(checkpoint: Path) -> TrainedPolicy:
+    """The checkpoint with its training data, whatever its instructions carry."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     config = PreTrainedConfig.from_pretrained(checkpoint)
-    if not (config.augment_instruction and config.use_absolute_position):
-        return None
     config.pretrained_path = checkpoint
     train = TrainPipelineConfig.from_pretrained(checkpoint)
     dataset = LeRobotDataset(train.dataset.repo_id, root=train.dataset.root, episodes=train.dataset.episodes)
@@ -105,8 +111,9 @@ def box_sensitivity(
 ) -> dict | None:
     """The checkpoint's box sensitivity on `frames` frames of the dataset it was trained on, or of its
     episodes' first steps only (None for a policy whose instructions carry no boxes)."""
-    trained = load_trained_policy(checkpoint)
-    return None if trained is None else measure_box_sensitivity(trained, frames, shift, seed, first_steps)
+    if not carries_boxes(checkpoint):
+        return None
+    return measure_box_sensitivity(load_trained_policy(checkpoint), frames, shift, seed, first_steps)
 
 
 def measure_box_sensitivity(
