@@ -492,3 +492,40 @@ def test_an_embedding_is_swapped_only_with_one_of_its_own_task_from_another_epis
             assert partner == -1, frame
     for frame, partner in enumerate(swap(episodes, tasks, same_task=False)):
         assert tasks[partner] != tasks[frame], frame
+
+
+def test_the_checkpoint_curve_reads_back_the_budget_its_folder_was_run_under(tmp_path):
+    """The curve evaluates each checkpoint with the cell's own `lerobot-eval` command, which it builds from the
+    folder's budget.json: a budget read back must equal the one the runner wrote (tuples, `only`'s nesting)."""
+    from dataclasses import replace
+
+    from lerobot_oci.benchmark import BUDGETS
+    from lerobot_oci.benchmark.command import check_budget
+
+    written = replace(BUDGETS["standard"], epochs=120.0, eval_flags=("--env.episode_length=300",))
+    check_budget(tmp_path, written)  # writes budget.json as a run does
+    assert _example("probe_checkpoint_curve").read_budget(tmp_path) == written
+    with pytest.raises(SystemExit, match=r"no budget\.json in"):
+        _example("probe_checkpoint_curve").read_budget(tmp_path / "elsewhere")
+
+
+def test_the_checkpoint_curve_refuses_a_step_whose_checkpoint_is_gone(tmp_path):
+    (tmp_path / "train" / "checkpoints" / "005000" / "pretrained_model").mkdir(parents=True)  # no weights in it
+    with pytest.raises(SystemExit, match=r"no checkpoint at step 5000 in .*evaluate the numbered ones while it trains"):
+        _example("probe_checkpoint_curve").numbered_checkpoint(tmp_path, 5000)
+
+
+def test_the_checkpoint_curve_shows_each_tasks_success_and_the_mean_per_step(tmp_path):
+    from lerobot_oci.benchmark.cells import Cell, cell_record
+
+    curve = _example("probe_checkpoint_curve")
+    cell = Cell(variant="oci", backend="tiny", layout="fixed", view="left", demos=25, seed=1)
+    points = [
+        cell_record(cell, {"microwave": [True, False], "light_switch": [True, True]}, steps=2500, epochs=30.5),
+        cell_record(cell, {"microwave": [False, False], "light_switch": [True, False]}, steps=5000, epochs=61.1),
+    ]
+    rows = curve.curve_table(points).splitlines()
+    assert rows[0] == "| step | epochs | microwave | light_switch | mean |"
+    assert rows[2:] == ["| 2500 | 30 | 50 | 100 | 75.0 |", "| 5000 | 61 | 0 | 50 | 25.0 |"]
+    curve.curve_chart(points, "a curve", tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").read_bytes().startswith(b"\x89PNG")
