@@ -529,3 +529,26 @@ def test_the_checkpoint_curve_shows_each_tasks_success_and_the_mean_per_step(tmp
     assert rows[2:] == ["| 2500 | 30 | 50 | 100 | 75.0 |", "| 5000 | 61 | 0 | 50 | 25.0 |"]
     curve.curve_chart(points, "a curve", tmp_path / "curve.png")
     assert (tmp_path / "curve.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_seen_texts_split_each_tasks_episodes_by_whether_training_had_their_text():
+    from lerobot_oci.envs.kitchen.tasks import TASKS
+    from lerobot_oci.instruction import AugmentedInstruction
+
+    probe = _example("probe_seen_texts")
+
+    def text(task: str, x: float) -> str:
+        name = TASKS[task].instruction.split(" of the ")[-1]  # a name the instruction says verbatim
+        boxes = {name: (x, 0.1, x + 0.2, 0.3)}
+        return AugmentedInstruction.from_boxes(TASKS[task].instruction, boxes, (0.4, 0.4, 0.9, 0.8)).to_text()
+
+    # a log as lerobot-eval writes it: the burner's two episodes, then the hinged cabinet's, other lines between
+    logged = [text("bottom_burner", 0.1), text("bottom_burner", 0.2), text("hinge_cabinet", 0.3)]
+    log = "\n".join(f"INFO OCI augment: episode {i + 1} (env {i % 2}): {t}\nRollout" for i, t in enumerate(logged))
+    texts = probe.evaluation_texts(log)
+    assert texts == {"bottom_burner": logged[:2], "hinge_cabinet": logged[2:]}
+    per_task = {"bottom_burner": {"successes": [True, True]}, "hinge_cabinet": {"successes": [True]}}
+    records = {"run": {"per_task": per_task}}
+    split = probe.seen_split(texts, {logged[1], logged[2]}, records)  # training saw the burner's second text only
+    assert split["bottom_burner"] == {"episodes": 2, "seen": 1, "run": {"seen": 1, "unseen": 1}}
+    assert split["hinge_cabinet"] == {"episodes": 1, "seen": 1, "run": {"seen": 1, "unseen": 0}}
