@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from dataclasses import fields
 from pathlib import Path
@@ -59,6 +60,8 @@ def evaluate_step(layout: Layout, budget: Budget, cell, step: int, frames: int) 
     """The cell's `lerobot-eval` on its checkpoint at `step`, as a cell record with the step and its epochs."""
     checkpoint = numbered_checkpoint(layout.run(cell), step)
     output = layout.out / "curve" / "runs" / f"{cell.key}-step{step}"
+    shutil.rmtree(output, ignore_errors=True)  # what a failed attempt left must not be read as this one's
+    output.mkdir(parents=True)
     command = eval_command(cell, budget, checkpoint, output / "eval", "cpu")
     start = time.monotonic()
     run_logged(command, output / "eval.log", threads=1)
