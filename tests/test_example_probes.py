@@ -552,3 +552,31 @@ def test_seen_texts_split_each_tasks_episodes_by_whether_training_had_their_text
     split = probe.seen_split(texts, {logged[1], logged[2]}, records)  # training saw the burner's second text only
     assert split["bottom_burner"] == {"episodes": 2, "seen": 1, "run": {"seen": 1, "unseen": 1}}
     assert split["hinge_cabinet"] == {"episodes": 1, "seen": 1, "run": {"seen": 1, "unseen": 0}}
+
+
+def test_the_checkpoint_curve_evaluates_a_step_into_a_folder_of_its_own_and_records_its_epochs(tmp_path, monkeypatch):
+    """`lerobot-eval` is replaced by a stand-in that writes its log and eval_info.json where the command says."""
+    from lerobot_oci.benchmark import BUDGETS
+    from lerobot_oci.benchmark.cells import Cell
+    from lerobot_oci.benchmark.runner import Layout
+
+    curve = _example("probe_checkpoint_curve")
+    cell = Cell(variant="oci", backend="tiny", layout="fixed", view="left", demos=25, seed=1)
+    layout = Layout(tmp_path)
+    weights = layout.run(cell) / "train" / "checkpoints" / "002500" / "pretrained_model" / "model.safetensors"
+    weights.parent.mkdir(parents=True)
+    weights.touch()
+
+    def lerobot_eval(command: list[str], log: Path, threads: int) -> str:
+        log.write_text("evaluated")  # fails where the folder was not made first
+        output = Path(next(flag for flag in command if flag.startswith("--output_dir=")).split("=", 1)[1])
+        output.mkdir()
+        per_task = [{"task_group": "microwave", "metrics": {"successes": [True, False, True, True]}}]
+        (output / "eval_info.json").write_text(json.dumps({"per_task": per_task}))
+        return "evaluated"
+
+    monkeypatch.setattr(curve, "run_logged", lerobot_eval)
+    record = curve.evaluate_step(layout, BUDGETS["standard"], cell, 2500, frames=5240)
+    assert record["steps"] == 2500 and record["epochs"] == round(2500 * 64 / 5240, 1) == 30.5
+    assert record["per_task"]["microwave"]["successes"] == [True, False, True, True] and record["success_rate"] == 0.75
+    assert f"--policy.path={weights.parent}" in record["commands"]["eval"]
