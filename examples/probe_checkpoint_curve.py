@@ -95,13 +95,13 @@ def curve_chart(points: list[dict], title: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     epochs = [point["epochs"] for point in points]
-    figure, axes = plt.subplots(figsize=(7, 4))
+    figure, axes = plt.subplots(figsize=(8, 4))
     for task in points[0]["per_task"]:
         rates = [100 * point["per_task"][task]["success_rate"] for point in points]
         axes.plot(epochs, rates, marker="o", linewidth=1, alpha=0.7, label=task)
     axes.plot(epochs, [100 * point["success_rate"] for point in points], "k-o", linewidth=2.5, label="mean")
     axes.set(xlabel="epochs", ylabel="success (%)", ylim=(-5, 105), title=title)
-    axes.legend(fontsize=8, loc="lower left")
+    axes.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))  # beside the lines, not over them
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
