@@ -76,13 +76,21 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--backend", default="tiny", help="whose annotations the cell trained with")
     parser.add_argument("--records", type=Path, nargs="*", default=[], help="cell records to split by seen text")
     args = parser.parse_args(argv)
-    config = json.loads((args.run / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
-    lines = (args.data / ANNOTATIONS_DIR / args.backend / RECORDS_FILE).read_text().splitlines()
+    config_path = args.run / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json"
+    annotations_path = args.data / ANNOTATIONS_DIR / args.backend / RECORDS_FILE
+    for path, what in ((config_path, "--run: a cell's run folder"), (annotations_path, "--data and --backend")):
+        if not path.is_file():
+            raise SystemExit(f"probe_seen_texts: no {path}; check {what}")
+    config = json.loads(config_path.read_text())
+    lines = annotations_path.read_text().splitlines()
     seen = training_texts(
         [json.loads(line) for line in lines], config["use_absolute_position"], config["use_relative_position"]
     )
     texts = evaluation_texts((args.run / "eval.log").read_text(errors="replace"))
     records = {path.stem: json.loads(path.read_text()) for path in args.records}
+    for name, record in records.items():
+        if missing := sorted(texts.keys() - record.get("per_task", {}).keys()):
+            raise SystemExit(f"probe_seen_texts: the record {name} holds no episodes of {', '.join(missing)}")
     split = seen_split(texts, seen, records)
     print("| task | episodes | seen text | " + " | ".join(f"{n}: seen / unseen" for n in records) + " |")
     print("|---" * (3 + len(records)) + "|")
