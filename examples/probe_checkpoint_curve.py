@@ -19,18 +19,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import time
 from dataclasses import fields
 from pathlib import Path
 
 from tqdm import tqdm
 
 from lerobot_oci.benchmark.budgets import Budget
-from lerobot_oci.benchmark.cells import cell_record, eval_command, successes_per_task, training_episodes, write_result
+from lerobot_oci.benchmark.cells import cell_record, training_episodes, write_result
 from lerobot_oci.benchmark.command import BUDGET_FILE
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.runner import Layout, frames_in, plan, run_logged
+from lerobot_oci.benchmark.runner import Layout, evaluate_checkpoint, frames_in, plan
 
 
 def _tuples(value):
@@ -56,22 +54,22 @@ def numbered_checkpoint(run: Path, step: int) -> Path:
     return checkpoint
 
 
+def epochs_at(step: int, budget: Budget, frames: int) -> float:
+    """How many passes over the cell's `frames` training frames `step` batches make."""
+    return round(step * budget.batch_size / frames, 1)
+
+
 def evaluate_step(layout: Layout, budget: Budget, cell, step: int, frames: int) -> dict:
     """The cell's `lerobot-eval` on its checkpoint at `step`, as a cell record with the step and its epochs."""
     checkpoint = numbered_checkpoint(layout.run(cell), step)
     output = layout.out / "curve" / "runs" / f"{cell.key}-step{step}"
-    shutil.rmtree(output, ignore_errors=True)  # what a failed attempt left must not be read as this one's
-    output.mkdir(parents=True)
-    command = eval_command(cell, budget, checkpoint, output / "eval", "cpu")
-    start = time.monotonic()
-    run_logged(command, output / "eval.log", threads=1)
-    per_task = successes_per_task(json.loads((output / "eval" / "eval_info.json").read_text()))
+    per_task, seconds, command = evaluate_checkpoint(cell, budget, checkpoint, output, "cpu", threads=1)
     return cell_record(
         cell,
         per_task,
         steps=step,
-        epochs=round(step * budget.batch_size / frames, 1),
-        eval_seconds=round(time.monotonic() - start, 1),
+        epochs=epochs_at(step, budget, frames),
+        eval_seconds=seconds,
         commands={"eval": " ".join(command)},
         checkpoint=str(checkpoint),
         code=provenance(),
@@ -124,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict]]:
             points.append(json.loads(path.read_text()))
         if layout.result(cell).exists():  # the finished cell: the run's last checkpoint
             final = json.loads(layout.result(cell).read_text())
-            points.append({**final, "epochs": round(final["steps"] * budget.batch_size / frames, 1)})
+            points.append({**final, "epochs": epochs_at(final["steps"], budget, frames)})
         table = curve_table(points)
         print(table)
         (args.out / "curve" / f"{cell.key}.md").write_text(f"# {cell.key}: success over the epochs\n\n{table}\n")

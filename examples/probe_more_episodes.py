@@ -27,8 +27,6 @@ import json
 import logging
 import os
 import re
-import shutil
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -36,9 +34,9 @@ from pathlib import Path
 from report_probes import record_budget, report
 from tqdm import tqdm
 
-from lerobot_oci.benchmark.cells import Cell, cell_record, eval_command, successes_per_task, write_result
+from lerobot_oci.benchmark.cells import Cell, cell_record, write_result
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.runner import CellFailed, check_held_out, run_logged
+from lerobot_oci.benchmark.runner import CellFailed, check_held_out, evaluate_checkpoint
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -70,14 +68,9 @@ def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
     data = training_data(record)
     check_held_out(data, first_seed, episodes)
     budget = replace(record_budget(path, record), eval_episodes=episodes)
-    run = out / "runs" / cell.key
-    shutil.rmtree(run / "eval", ignore_errors=True)  # what a failed attempt left must not be read as this one's
-    run.mkdir(parents=True, exist_ok=True)
-    command = eval_command(cell, budget, checkpoint, run / "eval", "cpu", first_seed=first_seed)
-    start = time.monotonic()
-    run_logged(command, run / "eval.log", threads=1)
-    seconds = round(time.monotonic() - start, 1)
-    more = successes_per_task(json.loads((run / "eval" / "eval_info.json").read_text()))
+    more, seconds, command = evaluate_checkpoint(
+        cell, budget, checkpoint, out / "runs" / cell.key, "cpu", threads=1, first_seed=first_seed
+    )
     if more.keys() != record["per_task"].keys():
         raise SystemExit(f"probe_more_episodes: {cell.key} evaluated tasks {sorted(more)}, its record holds others")
     per_task = {task: record["per_task"][task]["successes"] + more[task] for task in more}

@@ -319,7 +319,7 @@ def test_more_episodes_continue_from_the_seed_after_the_records_last_and_append_
         (output / "eval_info.json").write_text(json.dumps({"per_task": per_task}))
         return ""
 
-    monkeypatch.setattr(more, "run_logged", evaluate)
+    monkeypatch.setattr("lerobot_oci.benchmark.runner.run_logged", evaluate)
     extended = more.extend(path, record, 3, tmp_path / "out")
     [command] = commands
     # lerobot-eval seeds a task's episode i with seed + i: the record's 20 episodes were seeds 10^7 .. 10^7 + 19.
@@ -347,7 +347,7 @@ def test_a_failed_evaluation_is_named_in_one_line_and_the_other_records_are_kept
         per_task = [{"task_group": t, "metrics": {"successes": [True]}} for t in kept["per_task"]]
         (output / "eval_info.json").write_text(json.dumps({"per_task": per_task}))
 
-    monkeypatch.setattr(more, "run_logged", evaluate)
+    monkeypatch.setattr("lerobot_oci.benchmark.runner.run_logged", evaluate)
     argv = ["--out", str(tmp_path / "out"), "--episodes", "1", "--workers", "1", "--extend", str(broken), str(fine)]
     named = r"1 evaluation\(s\) failed .*\n.*seed0: lerobot-eval failed \(.*eval\.log\):$"  # the cell and its log
     with pytest.raises(SystemExit, match=named):
@@ -361,7 +361,11 @@ def test_more_episodes_refuse_seeds_the_training_data_was_recorded_from(tmp_path
     monkeypatch.syspath_prepend(str(EXAMPLES))
     more = _example("probe_more_episodes")
     path, record = _extendable(tmp_path, FAR_RECORDS[0], recording_seeds=[EVAL_SEED + 21])
-    monkeypatch.setattr(more, "run_logged", lambda *args, **kwargs: pytest.fail("evaluated on a recording seed"))
+
+    def never(*args, **kwargs):
+        pytest.fail("evaluated on a recording seed")
+
+    monkeypatch.setattr("lerobot_oci.benchmark.runner.run_logged", never)
     with pytest.raises(ValueError, match="include 1 recording seeds"):
         more.extend(path, record, 3, tmp_path / "out")
 
@@ -575,7 +579,7 @@ def test_the_checkpoint_curve_evaluates_a_step_into_a_folder_of_its_own_and_reco
         (output / "eval_info.json").write_text(json.dumps({"per_task": per_task}))
         return "evaluated"
 
-    monkeypatch.setattr(curve, "run_logged", lerobot_eval)
+    monkeypatch.setattr("lerobot_oci.benchmark.runner.run_logged", lerobot_eval)
     record = curve.evaluate_step(layout, BUDGETS["standard"], cell, 2500, frames=5240)
     assert record["steps"] == 2500 and record["epochs"] == round(2500 * 64 / 5240, 1) == 30.5
     assert record["per_task"]["microwave"]["successes"] == [True, False, True, True] and record["success_rate"] == 0.75

@@ -190,17 +190,18 @@ def _checkpoint(layout: Layout, cell: Cell) -> Path:
     return last_model(layout.run(cell))
 
 
-def _evaluate(cell: Cell, budget: Budget, layout: Layout, device: str, threads: int) -> tuple[dict, float, list[str]]:
-    """`lerobot-eval` on the cell's checkpoint: each task's successes, the seconds it took and the command."""
-    run = layout.run(cell)
-    if (run / "eval").exists():
-        shutil.rmtree(run / "eval")
-    evaluate = eval_command(cell, budget, _checkpoint(layout, cell), run / "eval", device)
+def evaluate_checkpoint(
+    cell: Cell, budget: Budget, checkpoint: Path, folder: Path, device: str, threads: int, first_seed: int = EVAL_SEED
+) -> tuple[dict, float, list[str]]:
+    """The cell's `lerobot-eval` on `checkpoint`, logged into `folder` (`eval.log`, `eval/`): each task's
+    successes, the seconds it took and the command. A later `first_seed` evaluates further episodes."""
+    shutil.rmtree(folder / "eval", ignore_errors=True)  # what a failed attempt left must not be read as this one's
+    folder.mkdir(parents=True, exist_ok=True)
+    evaluate = eval_command(cell, budget, checkpoint, folder / "eval", device, first_seed=first_seed)
     start = time.monotonic()
-    run_logged(evaluate, run / "eval.log", threads)
-    eval_seconds = time.monotonic() - start
-    eval_info = json.loads((run / "eval" / "eval_info.json").read_text())
-    return successes_per_task(eval_info), round(eval_seconds, 1), evaluate
+    run_logged(evaluate, folder / "eval.log", threads)
+    seconds = round(time.monotonic() - start, 1)
+    return successes_per_task(json.loads((folder / "eval" / "eval_info.json").read_text())), seconds, evaluate
 
 
 def run_cell(
@@ -231,7 +232,9 @@ def run_cell(
         run_logged(command, log, threads)
         training.finish()
     training.prune()
-    per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
+    per_task, eval_seconds, evaluate = evaluate_checkpoint(
+        cell, budget, _checkpoint(layout, cell), layout.run(cell), device, threads
+    )
     checkpoint = _checkpoint(layout, cell)
     train_log = training.log()
     record = cell_record(
@@ -259,7 +262,9 @@ TRAINING_FIELDS = ("steps", "train_seconds", "positions", "final_loss", "train_s
 def reevaluate_cell(record: dict, cell: Cell, budget: Budget, layout: Layout, device: str, threads: int) -> dict:
     """Evaluate a finished cell's checkpoint again on today's seeds (`evaluated_as_now`), keeping what its
     training measured; `evaluated_by` names the code that evaluated it, `code` still the code that trained it."""
-    per_task, eval_seconds, evaluate = _evaluate(cell, budget, layout, device, threads)
+    per_task, eval_seconds, evaluate = evaluate_checkpoint(
+        cell, budget, _checkpoint(layout, cell), layout.run(cell), device, threads
+    )
     kept = {name: record[name] for name in TRAINING_FIELDS}
     kept["resumed_from"] = record.get("resumed_from", [])  # records from before resuming never resumed
     commands = {"train": record["commands"]["train"], "eval": " ".join(evaluate)}
