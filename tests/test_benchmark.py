@@ -458,16 +458,20 @@ def test_shortened_benchmark_runs_end_to_end_and_resumes(tmp_path):
 
 def test_an_interrupted_cell_resumes_from_its_last_checkpoint(tmp_path):
     """A cell killed after its first checkpoint trains on from it with LeRobot's `--resume=true` on the next
-    run (its record says so); one killed after training, during evaluation, is evaluated without training.
-    An OCI cell, so the resumed run also rebuilds the MLLM step of the preprocessor from the checkpoint."""
+    run (its record says so) to the weights an uninterrupted run of its command reaches; one killed
+    after training, during evaluation, is evaluated without training. An OCI cell, so the resumed run also
+    rebuilds the MLLM step of the preprocessor from the checkpoint. Dropout is off: LeRobot restores the RNG
+    before the data loader draws from it, so with dropout the masks after a resume differ (probe_resume.py)."""
     import subprocess
     import threading
     import time
 
-    from lerobot_oci.benchmark.resume import CellTraining
+    from safetensors.torch import load_file
+
+    from lerobot_oci.benchmark.resume import CellTraining, last_model
     from lerobot_oci.benchmark.runner import CellFailed, Layout, prepare_backends, record_datasets, run_cell
 
-    budget = _budget(variants=("oci",), backends=("tiny",), steps=40)
+    budget = _budget(variants=("oci",), backends=("tiny",), steps=40, train_flags=(*TINY_POLICY, "--policy.dropout=0"))
     layout = Layout(tmp_path / "bench")
     record_datasets(budget, layout, workers=1)
     tiny = prepare_backends(budget, layout, {})["tiny"]
@@ -490,6 +494,16 @@ def test_an_interrupted_cell_resumes_from_its_last_checkpoint(tmp_path):
     assert record["resumed_from"] == [10] and record["steps"] == 40 and record["train_seconds"] > 0
     assert "Resuming data order" in (layout.run(cell) / "train-from-10.log").read_text(), "LeRobot's resume ran"
     assert [p.name for p in checkpoints.iterdir() if p.name != "last"] == ["000040"], "earlier checkpoints go"
+    straight = Layout(tmp_path / "straight")
+    straight.data(cell.layout, cell.view).parent.mkdir(parents=True)
+    straight.data(cell.layout, cell.view).symlink_to(layout.data(cell.layout, cell.view))  # the same demonstrations
+    assert run_cell(cell, budget, straight, tiny, "cpu", threads=1, checkpoint_every=10)["resumed_from"] == []
+    resumed = load_file(last_model(layout.run(cell)) / "model.safetensors")
+    uninterrupted = load_file(last_model(straight.run(cell)) / "model.safetensors")
+    # Equal to float error: the image and text caches start empty again, so the resumed run computes some features
+    # in batches of other sizes, and the kernels' last bits depend on that; dropout's masks would move them by far more.
+    largest = max((resumed[name] - uninterrupted[name]).abs().max().item() for name in resumed)
+    assert largest < 1e-4, f"the resumed weights lie {largest:.2g} from the uninterrupted run's"
 
     weights = checkpoints / "last" / "pretrained_model" / "model.safetensors"
     trained_at = weights.stat().st_mtime_ns

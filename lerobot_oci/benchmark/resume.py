@@ -6,6 +6,11 @@ from the last one with LeRobot's own `--resume=true` (weights, optimizer, schedu
 position), provided the cell's training command is the one that wrote it; any other command starts afresh.
 The record names the steps it resumed from (`resumed_from`) and counts only the seconds that led to its
 weights.
+
+A resumed cell is not the run it interrupted: LeRobot restores the RNG before the data loader draws its seed
+from it, so every dropout mask after the resume differs (`examples/probe_resume.py`: weights 0.002 apart 20
+steps later; equal with dropout off). It is another draw of the same training, as far from the uninterrupted
+run as another seed may be (README, "A cell moves with its training run").
 """
 
 from __future__ import annotations

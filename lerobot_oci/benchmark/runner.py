@@ -173,15 +173,21 @@ def frames_in(root: Path, episodes: list[int]) -> int:
     return sum(lengths[i] for i in episodes)
 
 
-def run_logged(command: list[str], log: Path, threads: int) -> str:
-    """Run one of this environment's CLIs (`lerobot-train`, `lerobot-eval`) on `threads` threads with its output
-    in `log`; its text, or `CellFailed` with the log's tail."""
+def start_logged(command: list[str], log: Path, threads: int) -> subprocess.Popen:
+    """Start one of this environment's CLIs (`lerobot-train`, `lerobot-eval`) on `threads` threads with its
+    output in `log`."""
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     env.setdefault("MUJOCO_GL", "egl")
-    with log.open("w") as handle:
-        done = subprocess.run([str(BIN / command[0]), *command[1:]], stdout=handle, stderr=subprocess.STDOUT, env=env)
+    with log.open("w") as handle:  # the child holds its own copy of the file
+        return subprocess.Popen([str(BIN / command[0]), *command[1:]], stdout=handle, stderr=subprocess.STDOUT, env=env)
+
+
+def run_logged(command: list[str], log: Path, threads: int) -> str:
+    """Run one of this environment's CLIs to its end (`start_logged`); its text, or `CellFailed` with the log's
+    tail."""
+    returncode = start_logged(command, log, threads).wait()
     text = log.read_text(errors="replace")
-    if done.returncode != 0:
+    if returncode != 0:
         raise CellFailed(f"{' '.join(command[:1])} failed ({log}):\n{text[-3000:]}")
     return text
 
