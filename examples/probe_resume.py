@@ -77,8 +77,10 @@ def main(argv: list[str] | None = None) -> dict:
     budget = replace(budget, train_flags=(*budget.train_flags, *args.train_flag))
     cell = plan(budget)[0]
     data = Layout(args.cells).data(cell.layout, cell.view)
-    shutil.rmtree(args.out, ignore_errors=True)  # LeRobot refuses an output folder that exists
-    args.out.mkdir(parents=True)
+    runs = ("straight", "again", "resumed")
+    for name in runs:  # an earlier attempt's: LeRobot refuses an output folder that exists
+        shutil.rmtree(args.out / name, ignore_errors=True)
+    args.out.mkdir(parents=True, exist_ok=True)
 
     def command(name: str) -> list[str]:
         output = args.out / name / "train"  # the runner's layout, where `last_model` looks
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
     config = last_model(args.out / "resumed") / "train_config.json"
     run_logged(["lerobot-train", f"--config_path={config}", "--resume=true"], args.out / "resumed.log", threads=1)
 
-    weights = {name: last_model(args.out / name) / "model.safetensors" for name in ("straight", "again", "resumed")}
+    weights = {name: last_model(args.out / name) / "model.safetensors" for name in runs}
     result = {
         "cell": cell.key,
         "steps": args.steps,
