@@ -37,9 +37,9 @@ from lerobot_oci.benchmark.resume import checkpoints_in, last_model
 from lerobot_oci.benchmark.runner import CellFailed, Layout, plan, run_logged, start_logged
 
 
-def interrupted_at(command: list[str], run: Path, step: int, log: Path) -> None:
+def interrupted_at(command: list[str], run: Path, step: int, log: Path, threads: int) -> None:
     """Start `command` and kill it as soon as LeRobot points `last` at the checkpoint of `step`."""
-    training = start_logged(command, log, threads=1)
+    training = start_logged(command, log, threads)
     last = checkpoints_in(run) / "last"
     while not (last.exists() and last.resolve().name == f"{step:06d}"):
         if training.poll() is not None:
@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--resume-at", type=int, default=20)
     parser.add_argument("--train-flag", action="append", default=[], help="a lerobot-train flag added to the cell's")
+    parser.add_argument("--threads", type=int, default=1, help="each run's CPU threads (the runner gives a cell 2)")
     args = parser.parse_args(argv)
     if not 0 < args.resume_at < args.steps:
         parser.error(f"--resume-at must lie between 0 and --steps ({args.steps}), not {args.resume_at}")
@@ -87,10 +88,11 @@ def main(argv: list[str] | None = None) -> dict:
         return train_command(cell, budget, data, output, "cpu", args.steps, checkpoint_every=args.resume_at)
 
     for name in ("straight", "again"):
-        run_logged(command(name), args.out / f"{name}.log", threads=1)
-    interrupted_at(command("resumed"), args.out / "resumed", args.resume_at, args.out / "resumed-first.log")
+        run_logged(command(name), args.out / f"{name}.log", args.threads)
+    first_log = args.out / "resumed-first.log"
+    interrupted_at(command("resumed"), args.out / "resumed", args.resume_at, first_log, args.threads)
     config = last_model(args.out / "resumed") / "train_config.json"
-    run_logged(["lerobot-train", f"--config_path={config}", "--resume=true"], args.out / "resumed.log", threads=1)
+    run_logged(["lerobot-train", f"--config_path={config}", "--resume=true"], args.out / "resumed.log", args.threads)
 
     weights = {name: last_model(args.out / name) / "model.safetensors" for name in runs}
     result = {
@@ -98,6 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
         "steps": args.steps,
         "resume_at": args.resume_at,
         "train_flags": list(budget.train_flags),
+        "threads": args.threads,
         "largest_weight_difference": {
             name: largest_difference(weights["straight"], weights[name]) for name in ("again", "resumed")
         },
