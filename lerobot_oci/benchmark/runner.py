@@ -238,10 +238,8 @@ def run_cell(
         run_logged(command, log, threads)
         training.finish()
     training.prune()
-    per_task, eval_seconds, evaluate = evaluate_checkpoint(
-        cell, budget, _checkpoint(layout, cell), layout.run(cell), device, threads
-    )
     checkpoint = _checkpoint(layout, cell)
+    per_task, eval_seconds, evaluate = evaluate_checkpoint(cell, budget, checkpoint, layout.run(cell), device, threads)
     train_log = training.log()
     record = cell_record(
         cell,
