@@ -31,7 +31,7 @@ from pathlib import Path
 from probe_checkpoint_curve import read_budget
 from safetensors.torch import load_file
 
-from lerobot_oci.benchmark.cells import train_command
+from lerobot_oci.benchmark.cells import LOGGED_LOSS, train_command
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.resume import checkpoints_in, last_model
 from lerobot_oci.benchmark.runner import CellFailed, Layout, plan, run_logged, start_logged
@@ -60,7 +60,7 @@ def largest_difference(first: Path, second: Path) -> float:
 def logged_losses(log: Path) -> dict[str, float]:
     """`lerobot-train`'s logged loss by step, from its log (progress bars' carriage returns split lines)."""
     text = log.read_text(errors="replace").replace("\r", "\n")
-    return {step: float(loss) for step, loss in re.findall(r"step:(\S+) .*? loss:([0-9.]+)", text)}
+    return {step: float(loss) for step, loss in re.findall(rf"step:(\S+) .*?{LOGGED_LOSS}", text)}
 
 
 def main(argv: list[str] | None = None) -> dict:

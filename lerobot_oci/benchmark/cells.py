@@ -113,9 +113,13 @@ def successes_per_task(eval_info: dict) -> dict[str, list[bool]]:
     return per_task
 
 
+# lerobot-train's logged loss; it writes small ones in scientific notation ("loss:6.5e-02")
+LOGGED_LOSS = r"\bloss:([0-9.]+(?:e-?\d+)?)"
+
+
 def final_loss(train_log: str) -> float | None:
     """The last `loss:` lerobot-train logged."""
-    found = re.findall(r"\bloss:([0-9.]+(?:e-?\d+)?)", train_log)
+    found = re.findall(LOGGED_LOSS, train_log)
     return float(found[-1]) if found else None
 
 
