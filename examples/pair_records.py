@@ -9,8 +9,9 @@ Every cell is evaluated from the same seeds, so a task's episode i starts from t
 episode pairs with the other set's episode of the same view, training seed, evaluation seed, task and index
 (`paired.Episode`), so each record meets the other set's record of its own training seed; the records must have
 been evaluated with the same `--env.*` flags (layout, image size, views) but for the tasks. Prints each task's
-success in both sets over the paired episodes and the won / lost counts with the sign test's p; `--json` writes
-them too.
+success in both sets over the paired episodes and the won / lost counts with the sign test's p, then the
+difference within each training seed with its mean and sd over the seeds (what speaks to the methods rather than
+the two sets of checkpoints: `paired.py`); `--json` writes them too.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
-from lerobot_oci.benchmark.paired import Episode, comparison, episode_outcomes
+from lerobot_oci.benchmark.paired import Episode, comparison, episode_outcomes, seed_differences
 
 
 def environment(record: dict) -> frozenset[str]:
@@ -53,7 +54,8 @@ def outcomes(paths: list[Path]) -> tuple[dict[Episode, bool], set[frozenset[str]
 
 
 def pair(mine: dict[Episode, bool], theirs: dict[Episode, bool]) -> dict:
-    """Per task and over `all`: both sets' success (%) on the episodes they share, and `comparison`'s won / lost."""
+    """Per task and over `all`: both sets' success (%) on the episodes they share, and `comparison`'s won / lost;
+    `all` also holds the `seed_differences`."""
     shared = mine.keys() & theirs.keys()
     if not shared:
         raise SystemExit(
@@ -69,6 +71,7 @@ def pair(mine: dict[Episode, bool], theirs: dict[Episode, bool]) -> dict:
             "theirs": 100 * sum(theirs[k] for k in keys) / len(keys),
         }
         | comparison(mine, theirs, keys)
+        | ({"seeds": seed_differences(mine, theirs, keys)} if name == "all" else {})
         for name, keys in groups.items()
     }
 
@@ -84,6 +87,10 @@ def table(pairs: dict) -> str:
             f"| {name} | {figures['mine']:.1f} | {figures['theirs']:.1f} | {figures['wins']} / {figures['losses']} "
             f"| {_p_value(figures['p'])} | {figures['pairs']} |"
         )
+    seeds = pairs["all"]["seeds"]
+    by_seed = ", ".join(f"seed {seed} {difference:+.1f}" for seed, difference in seeds["by_seed"].items())
+    spread = "" if seeds["sd"] is None else f" (sd {seeds['sd']:.1f})"
+    lines.append(f"\nmine - theirs by training seed: {by_seed}; mean {seeds['mean']:+.1f}{spread}")
     return "\n".join(lines)
 
 

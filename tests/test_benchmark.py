@@ -278,14 +278,37 @@ def test_rows_are_paired_on_the_same_episodes_of_the_same_training_seed():
     ]
     pairs = paired(records)
     oci = pairs["oci[tiny]"]["moved/25"]["plain"]
-    assert oci | {"per_task": None} == {"wins": 2, "losses": 1, "pairs": 6, "p": 1.0, "per_task": None}
+    ignored = {"per_task": None, "seeds": None}
+    assert oci | ignored == {"wins": 2, "losses": 1, "pairs": 6, "p": 1.0} | ignored
     assert oci["per_task"]["bottom_burner"] == {"wins": 2, "losses": 1, "pairs": 3, "p": 1.0}
     assert oci["per_task"]["microwave"] | {"p": 0} == {"wins": 0, "losses": 0, "pairs": 3, "p": 0}
     no_abs = pairs["oci_no_abs[tiny]"]["moved/25"]
-    assert no_abs["plain"] | {"p": 0, "per_task": 0} == {"wins": 0, "losses": 2, "pairs": 6, "p": 0, "per_task": 0}
+    ignored = {"p": 0} | ignored
+    assert no_abs["plain"] | ignored == {"wins": 0, "losses": 2, "pairs": 6} | ignored
     # OCI's own variants are paired with OCI too, and plain is not paired again with OCI.
-    assert no_abs["oci[tiny]"] | {"p": 0, "per_task": 0} == {"wins": 0, "losses": 3, "pairs": 6, "p": 0, "per_task": 0}
+    assert no_abs["oci[tiny]"] | ignored == {"wins": 0, "losses": 3, "pairs": 6} | ignored
     assert "plain" not in pairs
+
+
+def test_a_pair_over_seeds_shows_the_difference_within_each_seed_and_its_spread():
+    def record(variant, backend, seed, burner):
+        return cell_record(Cell(variant, backend, "moved", "left", 25, seed), {"bottom_burner": burner})
+
+    T, F = True, False
+    records = [
+        record("plain", None, 0, [T, F, F, F]),
+        record("oci", "tiny", 0, [T, T, T, F]),  # seed 0: 75 % against 25 %, +50 points
+        record("plain", None, 1, [T, T, F, F]),
+        record("oci", "tiny", 1, [F, F, T, T]),  # seed 1: 50 % against 50 %, level (won 2, lost 2)
+    ]
+    seeds = paired(records)["oci[tiny]"]["moved/25"]["plain"]["seeds"]
+    assert seeds["by_seed"] == {0: pytest.approx(50.0), 1: pytest.approx(0.0)}
+    # the mean of +50 and 0, and their sample sd: sqrt((25^2 + 25^2) / 1)
+    assert (seeds["mean"], seeds["sd"]) == (pytest.approx(25.0), pytest.approx(25 * 2**0.5))
+    budget = _budget(layouts=("moved",), demos=(25,), seeds=(0, 1), tasks=("bottom_burner",))
+    text = markdown(budget, aggregate(records), {}, episode_counts(records))
+    assert "| OCI (`tiny`) | 4 / 2 (p = 0.69); by seed +25.0 (sd 35.4) |" in text, "the column's pair, by seed"
+    assert "| OCI (`tiny`) | 4 / 2 (p = 0.69) |" in text, "a task's pair stays won / lost only"
 
 
 def test_eval_info_without_tasks_and_logs_are_read_strictly():

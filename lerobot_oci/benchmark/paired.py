@@ -2,11 +2,14 @@
 
 Every cell is evaluated from the same seeds, so a task's episode i starts from the same kitchen for every row
 and training seed. Counting the episodes only one of two rows succeeded on, and a sign test on those counts,
-separates rows more sharply than their pooled means' standard errors, which ignore the pairing."""
+separates rows more sharply than their pooled means' standard errors, which ignore the pairing. But it separates
+two trained policies, not two methods: a cell moves with its training run by as much as the seed moves a row,
+so the difference within each training seed, and its spread over the seeds, is what speaks to the rows."""
 
 from __future__ import annotations
 
 import math
+import statistics
 from collections import defaultdict
 from typing import NamedTuple
 
@@ -56,11 +59,26 @@ def comparison(mine: dict, theirs: dict, episodes) -> dict:
     return {"wins": wins, "losses": losses, "pairs": len(episodes), "p": sign_test(wins, losses)}
 
 
+def seed_differences(mine: dict, theirs: dict, episodes) -> dict:
+    """`mine`'s success minus `theirs` (points) over each training seed's share of `episodes` (`by_seed`), and
+    the `mean` and `sd` of those differences over the seeds (`sd` None with one seed)."""
+    by_seed: dict[int, list[int]] = defaultdict(list)
+    for key in episodes:
+        by_seed[key.seed].append(int(mine[key]) - int(theirs[key]))
+    differences = {seed: 100 * sum(d) / len(d) for seed, d in sorted(by_seed.items())}
+    values = list(differences.values())
+    return {
+        "by_seed": differences,
+        "mean": statistics.mean(values),
+        "sd": statistics.stdev(values) if len(values) > 1 else None,
+    }
+
+
 def paired(records: list[dict]) -> dict:
     """paired[row][column][reference]: `wins` (episodes only `row` succeeded on), `losses` (only the reference),
     `pairs` (episodes both ran: same view, training seed, evaluation seed, task and index) and the sign test's
-    `p`, over the column and `per_task`, for each reference in `REFERENCES` that ran in that column and is not
-    `row` or a reference before it."""
+    `p`, over the column and `per_task`, and the column's `seed_differences` as `seeds`, for each reference in
+    `REFERENCES` that ran in that column and is not `row` or a reference before it."""
     outcomes = episode_outcomes(records)
     result: dict = defaultdict(lambda: defaultdict(dict))
     for row, columns in outcomes.items():
@@ -75,5 +93,8 @@ def paired(records: list[dict]) -> dict:
                     continue
                 tasks = sorted({key.task for key in shared})
                 per_task = {t: comparison(episodes, theirs, [k for k in shared if k.task == t]) for t in tasks}
-                result[row][column][reference] = comparison(episodes, theirs, shared) | {"per_task": per_task}
+                result[row][column][reference] = comparison(episodes, theirs, shared) | {
+                    "seeds": seed_differences(episodes, theirs, shared),
+                    "per_task": per_task,
+                }
     return result

@@ -121,7 +121,14 @@ def _p_value(p: float) -> str:
 
 
 def _pair(pair: dict | None) -> str:
-    return "–" if pair is None else f"{pair['wins']} / {pair['losses']} ({_p_value(pair['p'])})"
+    """Won / lost (p), and where the pair spans seeds, the within-seed difference's mean and sd over them."""
+    if pair is None:
+        return "–"
+    shown = f"{pair['wins']} / {pair['losses']} ({_p_value(pair['p'])})"
+    seeds = pair.get("seeds")  # a column's pairs have it, a task's do not
+    if seeds and seeds["sd"] is not None:
+        shown += f"; by seed {seeds['mean']:+.1f} (sd {seeds['sd']:.1f})"
+    return shown
 
 
 def episode_counts(records: list[dict]) -> list[int]:
@@ -145,7 +152,10 @@ def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) 
     lines = [
         f"### Paired against {_label(reference)}\n",
         "Episodes only this row succeeded on / only the reference did, over the evaluation episodes both ran (the "
-        "same seeds), and a two-sided sign test's p.\n",
+        "same seeds), and a two-sided sign test's p; by seed: this row's success minus the reference's within each "
+        "training seed, the mean and sd of those differences over the seeds (points). The sign test compares two "
+        "sets of trained policies; a cell moves with its training run, so a gap the by-seed sd covers is not one "
+        "between the rows.\n",
         f"| method | {heading} |",
         "|---" * (len(columns) + 1) + "|",
     ]
