@@ -4,6 +4,7 @@ the command as a person would type it again (issue 15, item 9)."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -57,3 +58,41 @@ def test_the_readme_shows_the_committed_standard_report_s_tables(title):
     assert _table_after(readme_section, title) == expected, (
         f"README's {title!r} differs from examples/results/benchmark_standard.md: copy the report's table"
     )
+
+
+def _rounds_to(shown: str, value: float) -> bool:
+    """Whether a figure as printed ("+2.7", "0.38", "-6") is `value` rounded to the digits it shows."""
+    decimals = len(shown.partition(".")[2])
+    return abs(float(shown) - value) <= 0.5 * 10**-decimals + 1e-9
+
+
+def test_the_readme_s_oci_against_plain_table_rounds_from_the_committed_report():
+    """The README's OCI-against-plain table is written by hand from the report's JSON: a figure copied from the
+    wrong column, or left behind when the report is remade, fails here."""
+    report = json.loads((RESULTS / "benchmark_standard.json").read_text())
+    oci, plain = report["rows"]["oci[tiny]"]["columns"], report["rows"]["plain"]["columns"]
+    readme = README.read_text()
+    table = readme[readme.index("| column | OCI - plain |") :].split("\n\n")[0].splitlines()[2:]
+    assert sorted(row.split("|")[1].strip() for row in table) == sorted(oci), "one row per column of the report"
+    for row in table:
+        column, gap, paired, by_seed, sensitivity = (cell.strip() for cell in row.strip("|").split("|"))
+        against = oci[column]["paired"]["plain"]
+        assert _rounds_to(gap, oci[column]["mean"] - plain[column]["mean"]), f"{column}: OCI - plain"
+        wins, losses, p = re.fullmatch(r"(\d+) / (\d+) \(p = ([\d.]+)\)", paired).groups()
+        assert (int(wins), int(losses)) == (against["wins"], against["losses"]), f"{column}: paired"
+        assert _rounds_to(p, against["p"]), f"{column}: the sign test's p"
+        seeds, sd = re.fullmatch(r"(.+) \(([\d.]+)\)", by_seed).groups()
+        by_seed_points = [against["seeds"]["by_seed"][seed] for seed in sorted(against["seeds"]["by_seed"], key=int)]
+        shown = seeds.split(" / ")
+        assert len(shown) == len(by_seed_points), f"{column}: one difference per seed"
+        assert all(map(_rounds_to, shown, by_seed_points)), f"{column}: by seed"
+        assert _rounds_to(sd, against["seeds"]["sd"]), f"{column}: by-seed sd"
+        layout, demos = column.split("/")
+        cells = [
+            c["positions"]["box_sensitivity"]
+            for c in report["cells"]
+            if (c["cell"]["variant"], c["cell"]["backend"], c["cell"]["layout"], c["cell"]["demos"])
+            == ("oci", "tiny", layout, int(demos))
+        ]
+        low, high = sensitivity.split("-")
+        assert _rounds_to(low, min(cells)) and _rounds_to(high, max(cells)), f"{column}: box sensitivity range"
