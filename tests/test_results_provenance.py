@@ -66,6 +66,20 @@ def _rounds_to(shown: str, value: float) -> bool:
     return abs(float(shown) - value) <= 0.5 * 10**-decimals + 1e-9
 
 
+def _check_against_plain(column: str, paired: str, by_seed: str, against: dict) -> None:
+    """Cells like "34 / 49 (p = 0.12)" and "-35 / +10 / +10 (26.0)" against a report's paired entry: episodes only
+    OCI won / only plain won with the sign test's p, and OCI minus plain per training seed with their sd."""
+    wins, losses, p = re.fullmatch(r"(\d+) / (\d+) \(p = ([\d.]+)\)", paired).groups()
+    assert (int(wins), int(losses)) == (against["wins"], against["losses"]), f"{column}: paired"
+    assert _rounds_to(p, against["p"]), f"{column}: the sign test's p"
+    seeds, sd = re.fullmatch(r"(.+) \(([\d.]+)\)", by_seed).groups()
+    by_seed_points = [against["seeds"]["by_seed"][seed] for seed in sorted(against["seeds"]["by_seed"], key=int)]
+    shown = seeds.split(" / ")
+    assert len(shown) == len(by_seed_points), f"{column}: one difference per seed"
+    assert all(map(_rounds_to, shown, by_seed_points)), f"{column}: by seed"
+    assert _rounds_to(sd, against["seeds"]["sd"]), f"{column}: by-seed sd"
+
+
 def test_the_readme_s_oci_against_plain_table_rounds_from_the_committed_report():
     """The README's OCI-against-plain table is written by hand from the report's JSON: a figure copied from the
     wrong column, or left behind when the report is remade, fails here."""
@@ -76,17 +90,8 @@ def test_the_readme_s_oci_against_plain_table_rounds_from_the_committed_report()
     assert sorted(row.split("|")[1].strip() for row in table) == sorted(oci), "one row per column of the report"
     for row in table:
         column, gap, paired, by_seed, sensitivity = (cell.strip() for cell in row.strip("|").split("|"))
-        against = oci[column]["paired"]["plain"]
         assert _rounds_to(gap, oci[column]["mean"] - plain[column]["mean"]), f"{column}: OCI - plain"
-        wins, losses, p = re.fullmatch(r"(\d+) / (\d+) \(p = ([\d.]+)\)", paired).groups()
-        assert (int(wins), int(losses)) == (against["wins"], against["losses"]), f"{column}: paired"
-        assert _rounds_to(p, against["p"]), f"{column}: the sign test's p"
-        seeds, sd = re.fullmatch(r"(.+) \(([\d.]+)\)", by_seed).groups()
-        by_seed_points = [against["seeds"]["by_seed"][seed] for seed in sorted(against["seeds"]["by_seed"], key=int)]
-        shown = seeds.split(" / ")
-        assert len(shown) == len(by_seed_points), f"{column}: one difference per seed"
-        assert all(map(_rounds_to, shown, by_seed_points)), f"{column}: by seed"
-        assert _rounds_to(sd, against["seeds"]["sd"]), f"{column}: by-seed sd"
+        _check_against_plain(column, paired, by_seed, oci[column]["paired"]["plain"])
         layout, demos = column.split("/")
         cells = [
             c["positions"]["box_sensitivity"]
@@ -96,3 +101,49 @@ def test_the_readme_s_oci_against_plain_table_rounds_from_the_committed_report()
         ]
         low, high = sensitivity.split("-")
         assert _rounds_to(low, min(cells)) and _rounds_to(high, max(cells)), f"{column}: box sensitivity range"
+
+
+# The 120-epoch probes' reports, one per column of the grid (examples/report_probes.py over six records each).
+EPOCH_REPORTS = {
+    "fixed/10": "probe_long_tasks_fixed5_e120_d10.json",
+    "fixed/25": "probe_long_tasks_fixed5_e120.json",
+    "moved/10": "probe_long_tasks_moved5_e120_d10.json",
+    "moved/25": "probe_long_tasks_moved5_e120.json",
+}
+
+
+def _shown_row(shown: str, column: dict) -> None:
+    """A cell like "65.7 (69 / 64 / 64)": the row's mean over the seeds, then each seed's mean in seed order."""
+    mean, seeds = re.fullmatch(r"([\d.]+) \((.+)\)", shown).groups()
+    assert _rounds_to(mean, column["mean"]), f"mean {mean}"
+    seed_means = [column["seed_means"][seed] for seed in sorted(column["seed_means"], key=int)]
+    shown_seeds = seeds.split(" / ")
+    assert len(shown_seeds) == len(seed_means), f"one figure per seed: {seeds}"
+    assert all(map(_rounds_to, shown_seeds, seed_means)), f"seeds {seeds} against {seed_means}"
+
+
+def test_the_readme_s_epochs_table_rounds_from_the_grid_and_the_120_epoch_reports():
+    """The README's table of both stops is written by hand from the grid's report (60 epochs) and the four probe
+    reports (120 epochs): a figure from the wrong column or stop, or left behind when a report is remade, fails."""
+    grid = json.loads((RESULTS / "benchmark_standard.json").read_text())["rows"]
+    readme = README.read_text()
+    table = readme[readme.index("| column | plain, 60 epochs |") :].split("\n\n")[0].splitlines()[2:]
+    assert sorted(row.split("|")[1].strip() for row in table) == sorted(EPOCH_REPORTS), "one row per column"
+    for row in table:
+        column, plain60, oci60, plain120, oci120, gaps, by_seed, paired = (
+            cell.strip() for cell in row.strip().strip("|").split("|")
+        )
+        long = json.loads((RESULTS / EPOCH_REPORTS[column]).read_text())["rows"]
+        for shown, figures in (
+            (plain60, grid["plain"]["columns"][column]),
+            (oci60, grid["oci[tiny]"]["columns"][column]),
+            (plain120, long["plain"]["columns"][column]),
+            (oci120, long["oci[tiny]"]["columns"][column]),
+        ):
+            _shown_row(shown, figures)
+        gap60, gap120 = gaps.split(" / ")
+        for shown, rows in ((gap60, grid), (gap120, long)):
+            assert _rounds_to(
+                shown, rows["oci[tiny]"]["columns"][column]["mean"] - rows["plain"]["columns"][column]["mean"]
+            )
+        _check_against_plain(column, paired, by_seed, long["oci[tiny]"]["columns"][column]["paired"]["plain"])
