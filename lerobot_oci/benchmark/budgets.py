@@ -138,8 +138,9 @@ BUDGETS = {
         # along the long tasks' arcs are what the averaged chunks repair (examples/results/benchmark_standard_notes.md,
         # "The long tasks on their own").
         train_flags=ACTION_CHUNKS,
-        # No --policy.use_amp: bf16 autocast pays only on CPUs with native bf16 (AMX); on one without it a step
-        # was 2.5x slower (1379 vs 547 ms), and fp32 computes the same numbers on every machine a cell may run on.
+        # No --policy.use_amp: bf16 autocast pays only on CPUs with native bf16 (AMX, avx512_bf16: there it halved an
+        # OCI cell at the same success over three seeds); on one without it a step was 2.5x slower (1379 vs 547 ms), and
+        # fp32 computes the same numbers on every machine a cell may run on.
     ),
     "full": Budget(
         name="full",
