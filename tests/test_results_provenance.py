@@ -112,7 +112,7 @@ EPOCH_REPORTS = {
 }
 
 
-def _shown_row(shown: str, column: dict) -> None:
+def _check_seeds_row(shown: str, column: dict) -> None:
     """A cell like "65.7 (69 / 64 / 64)": the row's mean over the seeds, then each seed's mean in seed order."""
     mean, seeds = re.fullmatch(r"([\d.]+) \((.+)\)", shown).groups()
     assert _rounds_to(mean, column["mean"]), f"mean {mean}"
@@ -140,10 +140,9 @@ def test_the_readme_s_epochs_table_rounds_from_the_grid_and_the_120_epoch_report
             (plain120, long["plain"]["columns"][column]),
             (oci120, long["oci[tiny]"]["columns"][column]),
         ):
-            _shown_row(shown, figures)
+            _check_seeds_row(shown, figures)
         gap60, gap120 = gaps.split(" / ")
         for shown, rows in ((gap60, grid), (gap120, long)):
-            assert _rounds_to(
-                shown, rows["oci[tiny]"]["columns"][column]["mean"] - rows["plain"]["columns"][column]["mean"]
-            )
+            gap = rows["oci[tiny]"]["columns"][column]["mean"] - rows["plain"]["columns"][column]["mean"]
+            assert _rounds_to(shown, gap), f"{column}: OCI - plain {shown} against {gap:.2f}"
         _check_against_plain(column, paired, by_seed, long["oci[tiny]"]["columns"][column]["paired"]["plain"])
