@@ -66,6 +66,21 @@ def _rounds_to(shown: str, value: float) -> bool:
     return abs(float(shown) - value) <= 0.5 * 10**-decimals + 1e-9
 
 
+def _table_rows(text: str, header: str) -> list[list[str]]:
+    """The stripped cells of each body row of the markdown table whose header row starts with `header` (the table
+    may sit indented in a list item)."""
+    table = text[text.index(header) :].split("\n\n")[0].splitlines()[2:]
+    return [[cell.strip() for cell in row.strip().strip("|").split("|")] for row in table]
+
+
+def _check_per_seed(shown: str, per_seed: dict, what: str) -> None:
+    """Figures like "+12 / +8 / -19" against a report's {seed: value}, one per training seed in seed order."""
+    values = [per_seed[seed] for seed in sorted(per_seed, key=int)]
+    figures = shown.split(" / ")
+    assert len(figures) == len(values), f"{what}: one figure per seed in {shown!r}"
+    assert all(map(_rounds_to, figures, values)), f"{what}: {shown} against {values}"
+
+
 def _check_against_plain(column: str, paired: str, by_seed: str, against: dict) -> None:
     """Cells like "34 / 49 (p = 0.12)" and "-35 / +10 / +10 (26.0)" against a report's paired entry: episodes only
     OCI won / only plain won with the sign test's p, and OCI minus plain per training seed with their sd."""
@@ -73,10 +88,7 @@ def _check_against_plain(column: str, paired: str, by_seed: str, against: dict) 
     assert (int(wins), int(losses)) == (against["wins"], against["losses"]), f"{column}: paired"
     assert _rounds_to(p, against["p"]), f"{column}: the sign test's p"
     seeds, sd = re.fullmatch(r"(.+) \(([\d.]+)\)", by_seed).groups()
-    by_seed_points = [against["seeds"]["by_seed"][seed] for seed in sorted(against["seeds"]["by_seed"], key=int)]
-    shown = seeds.split(" / ")
-    assert len(shown) == len(by_seed_points), f"{column}: one difference per seed"
-    assert all(map(_rounds_to, shown, by_seed_points)), f"{column}: by seed"
+    _check_per_seed(seeds, against["seeds"]["by_seed"], f"{column}: by seed")
     assert _rounds_to(sd, against["seeds"]["sd"]), f"{column}: by-seed sd"
 
 
@@ -86,10 +98,9 @@ def test_the_readme_s_oci_against_plain_table_rounds_from_the_committed_report()
     report = json.loads((RESULTS / "benchmark_standard.json").read_text())
     oci, plain = report["rows"]["oci[tiny]"]["columns"], report["rows"]["plain"]["columns"]
     readme = README.read_text()
-    table = readme[readme.index("| column | OCI - plain |") :].split("\n\n")[0].splitlines()[2:]
-    assert sorted(row.split("|")[1].strip() for row in table) == sorted(oci), "one row per column of the report"
-    for row in table:
-        column, gap, paired, by_seed, sensitivity = (cell.strip() for cell in row.strip("|").split("|"))
+    table = _table_rows(readme, "| column | OCI - plain |")
+    assert sorted(row[0] for row in table) == sorted(oci), "one row per column of the report"
+    for column, gap, paired, by_seed, sensitivity in table:
         assert _rounds_to(gap, oci[column]["mean"] - plain[column]["mean"]), f"{column}: OCI - plain"
         _check_against_plain(column, paired, by_seed, oci[column]["paired"]["plain"])
         layout, demos = column.split("/")
@@ -116,10 +127,7 @@ def _check_seeds_row(shown: str, column: dict) -> None:
     """A cell like "65.7 (69 / 64 / 64)": the row's mean over the seeds, then each seed's mean in seed order."""
     mean, seeds = re.fullmatch(r"([\d.]+) \((.+)\)", shown).groups()
     assert _rounds_to(mean, column["mean"]), f"mean {mean}"
-    seed_means = [column["seed_means"][seed] for seed in sorted(column["seed_means"], key=int)]
-    shown_seeds = seeds.split(" / ")
-    assert len(shown_seeds) == len(seed_means), f"one figure per seed: {seeds}"
-    assert all(map(_rounds_to, shown_seeds, seed_means)), f"seeds {seeds} against {seed_means}"
+    _check_per_seed(seeds, column["seed_means"], "seed means")
 
 
 def test_the_readme_s_epochs_table_rounds_from_the_grid_and_the_120_epoch_reports():
@@ -127,12 +135,9 @@ def test_the_readme_s_epochs_table_rounds_from_the_grid_and_the_120_epoch_report
     reports (120 epochs): a figure from the wrong column or stop, or left behind when a report is remade, fails."""
     grid = json.loads((RESULTS / "benchmark_standard.json").read_text())["rows"]
     readme = README.read_text()
-    table = readme[readme.index("| column | plain, 60 epochs |") :].split("\n\n")[0].splitlines()[2:]
-    assert sorted(row.split("|")[1].strip() for row in table) == sorted(EPOCH_REPORTS), "one row per column"
-    for row in table:
-        column, plain60, oci60, plain120, oci120, gaps, by_seed, paired = (
-            cell.strip() for cell in row.strip().strip("|").split("|")
-        )
+    table = _table_rows(readme, "| column | plain, 60 epochs |")
+    assert sorted(row[0] for row in table) == sorted(EPOCH_REPORTS), "one row per column"
+    for column, plain60, oci60, plain120, oci120, gaps, by_seed, paired in table:
         long = json.loads((RESULTS / EPOCH_REPORTS[column]).read_text())["rows"]
         for shown, figures in (
             (plain60, grid["plain"]["columns"][column]),
