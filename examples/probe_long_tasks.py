@@ -33,7 +33,11 @@ benchmark's own runner (stock `lerobot-train` and `lerobot-eval`, the steps rule
 paper's single-step head: the control the remedies were measured against.
 
 Each folder is one probe (a rerun resumes it, other settings are refused, another `--seed` adds a cell); the
-per-task success rates are printed and kept in OUT/results.json with the commands that produced them.
+per-task success rates are printed and kept in OUT/results.json with the commands that produced them. On two
+cores, two cells at once on one thread each, loading their own batches, finish sooner than the same cells one
+after the other (the notes, "Two cells at once"):
+
+    .venv/bin/python examples/probe_long_tasks.py --out ... --seed 0 1 --workers 2 --data-workers 0 ...
 """
 
 from __future__ import annotations
@@ -60,7 +64,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--backend", default="tiny", help="the MLLM backend of an OCI variant")
     parser.add_argument("--layout", default="fixed", choices=sorted(LAYOUT_NOISE))
     parser.add_argument("--demos", type=int, default=25)
-    parser.add_argument("--seed", type=int, default=0, help="the training seed")
+    parser.add_argument("--seed", type=int, nargs="+", default=[0], help="the training seed(s), one cell each")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="cells trained and evaluated at once, each on cpu_count / N threads"
+    )
+    parser.add_argument(
+        "--data-workers",
+        type=int,
+        default=BUDGETS["standard"].num_workers,
+        help="lerobot-train's --num_workers (0: each cell loads its batches in its own process)",
+    )
     parser.add_argument("--action-noise", type=float, default=0.0, help="DART-style recording (0: clean)")
     parser.add_argument("--slip-rate", type=float, default=0.0, help="share of recorded episodes pushed to slip")
     parser.add_argument("--train-flag", action="append", default=[], help="an extra lerobot-train flag")
@@ -77,7 +90,7 @@ def probe_budget(args: argparse.Namespace) -> Budget:
         tasks=tuple(args.tasks.split(",")),
         layouts=(args.layout,),
         demos=(args.demos,),
-        seeds=(args.seed,),
+        seeds=tuple(args.seed),
         variants=(args.variant,),
         backends=(args.backend,),
         only=(),
@@ -86,13 +99,14 @@ def probe_budget(args: argparse.Namespace) -> Budget:
         action_noise=args.action_noise,
         slip_rate=args.slip_rate,
         train_flags=tuple(args.train_flag),
+        num_workers=args.data_workers,
     )
 
 
 def main() -> None:
     args = parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
-    result = benchmark(probe_budget(args), args.out, measure=False)
+    result = benchmark(probe_budget(args), args.out, measure=False, workers=args.workers)
     for cell in result["cells"]:
         rates = {task: f"{100 * t['success_rate']:.0f} %" for task, t in cell["per_task"].items()}
         print(json.dumps({"cell": cell["key"], "success": f"{100 * cell['success_rate']:.1f} %", **rates}))

@@ -146,6 +146,23 @@ def test_the_long_task_probe_records_its_tasks_with_the_action_noise_and_slips_i
     assert [c.key for c in plan(probe.probe_budget(args))] == ["plain-none-fixed-left-25demos-seed0"]
 
 
+def test_the_long_task_probe_trains_one_cell_per_seed_with_the_data_workers_it_is_given(tmp_path):
+    from lerobot_oci.benchmark.cells import train_command
+    from lerobot_oci.benchmark.runner import plan
+
+    probe = _example("probe_long_tasks")
+    args = probe.parse_args(["--out", str(tmp_path), "--seed", "0", "1", "--workers", "2", "--data-workers", "0"])
+    budget = probe.probe_budget(args)
+    cells = plan(budget)
+    assert [c.key for c in cells] == ["plain-none-fixed-left-25demos-seed0", "plain-none-fixed-left-25demos-seed1"]
+    command = train_command(cells[1], budget, tmp_path / "data", tmp_path / "run", "cpu", 100, 50)
+    assert "--seed=1" in command and "--num_workers=0" in command
+    assert args.workers == 2
+    # Without the options a probe is one cell of the standard budget's data loading, as before.
+    default = probe.probe_budget(probe.parse_args(["--out", str(tmp_path)]))
+    assert default.seeds == (0,) and default.num_workers == probe.BUDGETS["standard"].num_workers
+
+
 def test_the_long_task_probe_records_and_evaluates_the_far_layout_at_its_own_noise(tmp_path, monkeypatch):
     from lerobot_oci.benchmark.cells import eval_command
     from lerobot_oci.benchmark.runner import Layout, plan, record_datasets
