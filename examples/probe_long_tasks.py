@@ -35,7 +35,7 @@ paper's single-step head: the control the remedies were measured against.
 Each folder is one probe (a rerun resumes it, other settings are refused, another `--seed` adds a cell); the
 per-task success rates are printed and kept in OUT/results.json with the commands that produced them. On two
 cores, two cells at once on one thread each, loading their own batches, finish sooner than the same cells one
-after the other (the notes, "Two cells at once"):
+after the other (the notes, "Two cells at once on two cores"):
 
     .venv/bin/python examples/probe_long_tasks.py --out ... --seed 0 1 --workers 2 --data-workers 0 ...
 """
