@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -146,18 +147,23 @@ def test_the_long_task_probe_records_its_tasks_with_the_action_noise_and_slips_i
     assert [c.key for c in plan(probe.probe_budget(args))] == ["plain-none-fixed-left-25demos-seed0"]
 
 
-def test_the_long_task_probe_trains_one_cell_per_seed_with_the_data_workers_it_is_given(tmp_path):
+def test_the_long_task_probe_trains_one_cell_per_seed_with_the_data_workers_it_is_given(tmp_path, monkeypatch):
     from lerobot_oci.benchmark.cells import train_command
     from lerobot_oci.benchmark.runner import plan
 
     probe = _example("probe_long_tasks")
-    args = probe.parse_args(["--out", str(tmp_path), "--seed", "0", "1", "--workers", "2", "--data-workers", "0"])
-    budget = probe.probe_budget(args)
+    argv = ["--out", str(tmp_path), "--seed", "0", "1", "--workers", "2", "--data-workers", "0"]
+    budget = probe.probe_budget(probe.parse_args(argv))
     cells = plan(budget)
     assert [c.key for c in cells] == ["plain-none-fixed-left-25demos-seed0", "plain-none-fixed-left-25demos-seed1"]
     command = train_command(cells[1], budget, tmp_path / "data", tmp_path / "run", "cpu", 100, 50)
     assert "--seed=1" in command and "--num_workers=0" in command
-    assert args.workers == 2
+    # `--workers` reaches the runner, which runs that many cells at once.
+    runs = []
+    monkeypatch.setattr(probe, "benchmark", lambda budget, out, **options: runs.append(options) or {"cells": []})
+    monkeypatch.setattr(sys, "argv", ["probe_long_tasks.py", *argv])
+    probe.main()
+    assert runs == [{"measure": False, "workers": 2}]
     # Without the options a probe is one cell of the standard budget's data loading, as before.
     default = probe.probe_budget(probe.parse_args(["--out", str(tmp_path)]))
     assert default.seeds == (0,) and default.num_workers == probe.BUDGETS["standard"].num_workers
