@@ -11,7 +11,7 @@ episode pairs with the other set's episode of the same view, training seed, eval
 been evaluated with the same `--env.*` flags (layout, image size, views) but for the tasks. Prints each task's
 success in both sets over the paired episodes and the won / lost counts with the sign test's p, then the
 difference within each training seed with its mean and sd over the seeds (what speaks to the methods rather than
-the two sets of checkpoints: `paired.py`); `--json` writes them too.
+the two sets of checkpoints: `paired.py`) and the t-test's p over the seeds; `--json` writes them too.
 """
 
 from __future__ import annotations
@@ -90,6 +90,8 @@ def table(pairs: dict) -> str:
     seeds = pairs["all"]["seeds"]
     by_seed = ", ".join(f"seed {seed} {difference:+.1f}" for seed, difference in seeds["by_seed"].items())
     spread = "" if seeds["sd"] is None else f" (sd {seeds['sd']:.1f})"
+    if (p := seeds["p"]) is not None:
+        spread += ", t-test over the seeds p < 0.001" if p < 0.001 else f", t-test over the seeds p = {p:.3f}"
     lines.append(f"\nmine - theirs by training seed: {by_seed}; mean {seeds['mean']:+.1f}{spread}")
     return "\n".join(lines)
 

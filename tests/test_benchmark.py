@@ -14,7 +14,7 @@ from conftest import TINY_MLLM, tiny_config_kwargs
 from lerobot_oci.benchmark import BUDGETS, Budget, benchmark
 from lerobot_oci.benchmark.cells import Cell, cell_record, final_loss, successes_per_task
 from lerobot_oci.benchmark.command import check_budget
-from lerobot_oci.benchmark.paired import paired, sign_test
+from lerobot_oci.benchmark.paired import paired, seed_t_test, sign_test
 from lerobot_oci.benchmark.provenance import command_line, cpu_description
 from lerobot_oci.benchmark.report import aggregate, bar_positions, episode_counts, markdown, panel_bars, summarise
 from lerobot_oci.benchmark.runner import plan, selected_cells
@@ -305,10 +305,22 @@ def test_a_pair_over_seeds_shows_the_difference_within_each_seed_and_its_spread(
     assert seeds["by_seed"] == {0: pytest.approx(50.0), 1: pytest.approx(0.0)}
     # the mean of +50 and 0, and their sample sd: sqrt((25^2 + 25^2) / 1)
     assert (seeds["mean"], seeds["sd"]) == (pytest.approx(25.0), pytest.approx(25 * 2**0.5))
+    # t = 25 / (35.4 / sqrt 2) = 1 on one degree of freedom, a Cauchy: two-sided p = 1 - 2 atan(1) / pi
+    assert seeds["p"] == pytest.approx(0.5)
     budget = _budget(layouts=("moved",), demos=(25,), seeds=(0, 1), tasks=("bottom_burner",))
     text = markdown(budget, aggregate(records), {}, episode_counts(records))
-    assert "| OCI (`tiny`) | 4 / 2 (p = 0.69); by seed +25.0 (sd 35.4) |" in text, "the column's pair, by seed"
+    assert "| OCI (`tiny`) | 4 / 2 (p = 0.69); by seed +25.0 (sd 35.4, p = 0.50) |" in text, "the column's pair"
     assert "| OCI (`tiny`) | 4 / 2 (p = 0.69) |" in text, "a task's pair stays won / lost only"
+
+
+def test_the_seeds_t_test_is_students_on_the_within_seed_differences():
+    # differences 1, 2, 3: mean 2, sd 1, t = 2 sqrt(3) on two degrees of freedom, where the two-sided tail is
+    # 1 - |t| / sqrt(2 + t^2) in closed form
+    t = 2 * 3**0.5
+    assert seed_t_test([1.0, 2.0, 3.0]) == pytest.approx(1 - t / (2 + t**2) ** 0.5)
+    assert seed_t_test([-1.0, -2.0, -3.0]) == pytest.approx(seed_t_test([1.0, 2.0, 3.0])), "two-sided"
+    assert seed_t_test([5.0]) is None, "one seed has no spread to test against"
+    assert seed_t_test([5.0, 5.0, 5.0]) is None, "equal differences leave t undefined"
 
 
 def test_eval_info_without_tasks_and_logs_are_read_strictly():

@@ -4,7 +4,8 @@ Every cell is evaluated from the same seeds, so a task's episode i starts from t
 and training seed. Counting the episodes only one of two rows succeeded on, and a sign test on those counts,
 separates rows more sharply than their pooled means' standard errors, which ignore the pairing. But it separates
 two trained policies, not two methods: a cell moves with its training run by as much as the seed moves a row,
-so the difference within each training seed, and its spread over the seeds, is what speaks to the rows."""
+so the difference within each training seed, and its spread over the seeds, is what speaks to the rows; a
+paired t-test over those differences (`seed_t_test`) is the test of the rows themselves."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import math
 import statistics
 from collections import defaultdict
 from typing import NamedTuple
+
+from scipy import stats
 
 from lerobot_oci.benchmark.cells import Cell
 
@@ -24,6 +27,15 @@ def sign_test(wins: int, losses: int) -> float:
     n = wins + losses
     tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2**n
     return min(1.0, 2 * tail)
+
+
+def seed_t_test(differences: list[float]) -> float | None:
+    """Two-sided p of a one-sample t-test of the within-seed differences against 0: each training seed is one
+    independent draw of both rows' training, so the seeds, not the episodes, are the sample. None where it is
+    undefined: fewer than two seeds, or differences all equal (no spread to scale them by)."""
+    if len(differences) < 2 or statistics.pstdev(differences) == 0:
+        return None
+    return float(stats.ttest_1samp(differences, 0.0).pvalue)
 
 
 class Episode(NamedTuple):
@@ -61,7 +73,7 @@ def comparison(mine: dict, theirs: dict, episodes) -> dict:
 
 def seed_differences(mine: dict, theirs: dict, episodes) -> dict:
     """`mine`'s success minus `theirs` (points) over each training seed's share of `episodes` (`by_seed`), and
-    the `mean` and `sd` of those differences over the seeds (`sd` None with one seed)."""
+    the `mean` and `sd` of those differences over the seeds (`sd` None with one seed) and `seed_t_test`'s `p`."""
     by_seed: dict[int, list[int]] = defaultdict(list)
     for key in episodes:
         by_seed[key.seed].append(int(mine[key]) - int(theirs[key]))
@@ -71,6 +83,7 @@ def seed_differences(mine: dict, theirs: dict, episodes) -> dict:
         "by_seed": differences,
         "mean": statistics.mean(values),
         "sd": statistics.stdev(values) if len(values) > 1 else None,
+        "p": seed_t_test(values),
     }
 
 

@@ -121,13 +121,15 @@ def _p_value(p: float) -> str:
 
 
 def _pair(pair: dict | None) -> str:
-    """Won / lost (p), and where the pair spans seeds, the within-seed difference's mean and sd over them."""
+    """Won / lost (p), and where the pair spans seeds, the within-seed difference's mean and sd over them, with
+    the t-test's p over the seeds where it is defined."""
     if pair is None:
         return "–"
     shown = f"{pair['wins']} / {pair['losses']} ({_p_value(pair['p'])})"
     seeds = pair.get("seeds")  # a column's pairs have it, a task's do not
     if seeds and seeds["sd"] is not None:
-        shown += f"; by seed {seeds['mean']:+.1f} (sd {seeds['sd']:.1f})"
+        seed_p = "" if seeds["p"] is None else f", {_p_value(seeds['p'])}"
+        shown += f"; by seed {seeds['mean']:+.1f} (sd {seeds['sd']:.1f}{seed_p})"
     return shown
 
 
@@ -153,9 +155,9 @@ def _paired_table(rows: dict, columns: list[str], heading: str, reference: str) 
         f"### Paired against {_label(reference)}\n",
         "Episodes only this row succeeded on / only the reference did, over the evaluation episodes both ran (the "
         "same seeds), and a two-sided sign test's p; by seed: this row's success minus the reference's within each "
-        "training seed, the mean and sd of those differences over the seeds (points). The sign test compares two "
-        "sets of trained policies; a cell moves with its training run, so a gap the by-seed sd covers is not one "
-        "between the rows.\n",
+        "training seed, the mean and sd of those differences over the seeds (points), and a t-test's p over the "
+        "seeds. The sign test compares two sets of trained policies; a cell moves with its training run, so the "
+        "seeds are the sample that speaks to the rows: their p, not the episodes', says whether the rows differ.\n",
         f"| method | {heading} |",
         "|---" * (len(columns) + 1) + "|",
     ]
