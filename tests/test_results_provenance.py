@@ -82,14 +82,16 @@ def _check_per_seed(shown: str, per_seed: dict, what: str) -> None:
 
 
 def _check_against_plain(column: str, paired: str, by_seed: str, against: dict) -> None:
-    """Cells like "34 / 49 (p = 0.12)" and "-35 / +10 / +10 (26.0)" against a report's paired entry: episodes only
-    OCI won / only plain won with the sign test's p, and OCI minus plain per training seed with their sd."""
+    """Cells like "34 / 49 (p = 0.12)" and "-35 / +10 / +10 (26.0; p = 0.77)" against a report's paired entry:
+    episodes only OCI won / only plain won with the sign test's p, and OCI minus plain per training seed with
+    their sd and the t-test's p over the seeds."""
     wins, losses, p = re.fullmatch(r"(\d+) / (\d+) \(p = ([\d.]+)\)", paired).groups()
     assert (int(wins), int(losses)) == (against["wins"], against["losses"]), f"{column}: paired"
     assert _rounds_to(p, against["p"]), f"{column}: the sign test's p"
-    seeds, sd = re.fullmatch(r"(.+) \(([\d.]+)\)", by_seed).groups()
+    seeds, sd, seed_p = re.fullmatch(r"(.+) \(([\d.]+); p = ([\d.]+)\)", by_seed).groups()
     _check_per_seed(seeds, against["seeds"]["by_seed"], f"{column}: by seed")
     assert _rounds_to(sd, against["seeds"]["sd"]), f"{column}: by-seed sd"
+    assert _rounds_to(seed_p, against["seeds"]["p"]), f"{column}: the t-test's p over the seeds"
 
 
 def test_the_readme_s_oci_against_plain_table_rounds_from_the_committed_report():
