@@ -30,7 +30,8 @@ PROBE_SCRIPT = "examples/probe_long_tasks.py"
 
 
 def record_budget(path: Path, record: dict) -> Budget:
-    """The budget a probe record was run under, read back from the probe command it keeps."""
+    """The budget a probe record was run under, read back from the probe command it keeps, narrowed to the
+    record's own training seed (a command with several `--seed` values made one record each)."""
     argv = shlex.split(record.get("code", {}).get("command", ""))  # a cell record keeps its command under `code`
     if PROBE_SCRIPT not in argv:
         raise SystemExit(
@@ -43,7 +44,7 @@ def record_budget(path: Path, record: dict) -> Budget:
             f"report_probes: {path}'s probe command does not parse with today's {PROBE_SCRIPT} (argparse's message "
             "above); report it from a worktree of the commit the record names"
         ) from None
-    return probe_budget(probe_args)
+    return replace(probe_budget(probe_args), seeds=(record["cell"]["seed"],))
 
 
 def merged_budget(budgets: dict[Path, Budget]) -> Budget:

@@ -278,6 +278,19 @@ def test_the_probe_report_pools_the_seeds_and_pairs_oci_with_plain_episode_by_ep
     assert f"| OCI (`tiny`) | {won} / {lost} (p = " in (out / "results.md").read_text()
 
 
+def test_the_probe_report_holds_the_seeds_of_the_records_it_is_given_not_of_their_commands(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    given = []
+    for path in FAR_RECORDS:  # as if each seed came from one probe run that named three seeds
+        record = json.loads(path.read_text())
+        record["code"]["command"] += " --seed 0 1 2"
+        given.append(tmp_path / path.name)
+        given[-1].write_text(json.dumps(record))
+    out = _example("report_probes").main(["--out", str(tmp_path / "report"), *map(str, given)])
+    assert json.loads((out / "results.json").read_text())["budget"]["seeds"] == [0, 1]
+    assert "seeds so far" not in (out / "results.md").read_text(), "every seed the report holds has run"
+
+
 def test_the_probe_report_refuses_records_run_with_other_settings(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))
     moved = json.loads(FAR_RECORDS[0].read_text())
