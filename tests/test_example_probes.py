@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
 
@@ -620,3 +621,65 @@ def test_the_checkpoint_curve_evaluates_a_step_into_a_folder_of_its_own_and_reco
     assert record["steps"] == 2500 and record["epochs"] == round(2500 * 64 / 5240, 1) == 30.5
     assert record["per_task"]["microwave"]["successes"] == [True, False, True, True] and record["success_rate"] == 0.75
     assert f"--policy.path={weights.parent}" in record["commands"]["eval"]
+
+
+def _answer(episode: int, task: str, x: float | None, name: str = "microwave") -> dict:
+    """An annotation record whose object box sits at `x` (None: the MLLM's answer fell back)."""
+    objects = [] if x is None else [{"name": name, "box": [x, 0.4, x + 0.2, 0.6], "direction": "left"}]
+    return {"episode_index": episode, "instruction": task, "objects": objects, "robot_box": [0.5, 0.3, 0.9, 0.9]}
+
+
+def test_the_frozen_answer_of_a_task_is_its_medoid_among_the_grounded_answers_naming_its_usual_objects(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))  # it shares probe_more_episodes.py's reading of a record
+    medoid = _example("probe_frozen_answers").medoid_answers
+    answers = [
+        _answer(0, "open", 0.10),
+        _answer(1, "open", 0.11),  # L1 distances to the others' boxes (x twice): 0.02 + 0.04, the least
+        _answer(2, "open", 0.13),
+        _answer(3, "open", None),  # fell back: no boxes to stand for the task
+        _answer(4, "open", 0.115, name="oven"),  # names another object than most of the task's answers
+        _answer(5, "slide", 0.5),
+    ]
+    assert medoid({a["episode_index"]: a for a in answers}) == {"open": 1, "slide": 5}
+    with pytest.raises(SystemExit, match="every training answer for 'open' fell back"):
+        medoid({3: _answer(3, "open", None)})
+
+
+def test_frozen_answers_replace_the_mllms_answer_of_every_new_episode_of_their_task(monkeypatch):
+    from dataclasses import asdict
+
+    from lerobot.lerobot_types import TransitionKey
+    from lerobot.processor import create_transition
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+    from lerobot_oci.episodes import start_rollout
+    from lerobot_oci.instruction import AugmentedInstruction
+    from lerobot_oci.mllm import MLLMConfig
+    from lerobot_oci.processor_oci import InstructionAugmentationStep
+
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    monkeypatch.setattr(InstructionAugmentationStep, "_ask", InstructionAugmentationStep._ask)  # undone afterwards
+    env = FrankaKitchenEnv(task="microwave", camera_views="left", image_size=32)
+    try:
+        observation = env.reset(seed=0)[0]
+        task = env.task_description
+    finally:
+        env.close()
+    image = torch.as_tensor(observation["pixels"]["left"]).permute(2, 0, 1).float()[None] / 255
+    state = torch.as_tensor(observation["environment_state"], dtype=torch.float32)[None]
+    transition = create_transition(
+        observation={"observation.images.left": image, OBS_ENV_STATE: state}, complementary_data={"task": [task]}
+    )
+    step = InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="sim")))
+    start_rollout()
+    own = step(transition)[TransitionKey.COMPLEMENTARY_DATA]["task"]
+    frozen = AugmentedInstruction.from_boxes(task, {"microwave": (0.1, 0.2, 0.3, 0.4)}, robot_box=(0.5, 0.3, 0.9, 0.9))
+    assert own != [frozen.to_text()], "the simulator's boxes are not the frozen ones"
+    _example("probe_frozen_answers").freeze_answers({task: (7, frozen)})
+    start_rollout()
+    assert step(transition)[TransitionKey.COMPLEMENTARY_DATA]["task"] == [frozen.to_text()]
+    start_rollout()
+    other = create_transition(observation=transition[TransitionKey.OBSERVATION], complementary_data={"task": ["x"]})
+    with pytest.raises(SystemExit, match="no frozen answer for 'x'"):
+        step(other)

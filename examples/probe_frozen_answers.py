@@ -1,0 +1,205 @@
+"""Does an OCI checkpoint's success come from what the MLLM reads in each episode? Evaluate it with one answer per task.
+
+In an evaluation the MLLM answers each episode's first frame: the boxes and directions in the text and the
+embedding feature reuse reads carry where this episode's kitchen is. This evaluates a cell's checkpoint again with
+`lerobot-eval`, from the same seeds and flags as its record, but with every episode given the answer (text and
+embedding) of one training episode of its task: the medoid of that task's answers in the cell's training data (the
+one whose boxes, the robot's included, lie nearest all the others'), an answer the policy trained on. The image and
+the arm's state still tell the policy where things are; only the MLLM's per-episode reading of the scene is gone.
+Each episode pairs with the record's own episode of the same seed, so if the success holds, the positions the MLLM
+read did not make it; if it falls to plain's, they did.
+
+    .venv/bin/python examples/probe_frozen_answers.py --out outputs/frozen_answers \\
+        examples/results/probe_long_tasks/oci_moved5_amp_pair-seed{3,4}.json
+    # then pair them with their own records, or with plain's
+    .venv/bin/python examples/pair_records.py --mine outputs/frozen_answers/cells/*.json \\
+        --theirs examples/results/probe_long_tasks/oci_moved5_amp_pair-seed{3,4}.json
+
+`--control` gives every episode its own MLLM answer through the same wrapper: it must reproduce the record episode
+for episode. Writes OUT/cells/<cell>.json (a rerun skips those there) and OUT/answers/<cell>.json (the answers
+given); `lerobot-eval`'s log is OUT/runs/<cell>/eval.log, where each episode's line reads `OCI augment (frozen
+answer of training episode N)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import shutil
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from probe_more_episodes import training_data
+from tqdm import tqdm
+
+from lerobot_oci.benchmark.cells import Cell, cell_record, successes_per_task, write_result
+from lerobot_oci.benchmark.provenance import provenance
+from lerobot_oci.benchmark.runner import CellFailed, run_logged
+from lerobot_oci.instruction import AugmentedInstruction
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+EVAL_WITH = "--eval-with"
+"""The first argument of this script's own run as `lerobot-eval` (`eval_with_answers`), then the answers file."""
+
+
+def training_episodes(record: dict) -> list[int]:
+    """The recording's episodes the cell trained on, from its `lerobot-train` command."""
+    found = re.search(r"--dataset\.episodes=\[([\d,]*)\]", record["commands"]["train"])
+    if found is None:
+        raise SystemExit(f"probe_frozen_answers: {record['key']}'s training command names no --dataset.episodes")
+    return [int(i) for i in found.group(1).split(",") if i]
+
+
+def answer_vector(answer: dict) -> np.ndarray:
+    """Every box of an annotation (its objects' by name, then the robot's) as one vector."""
+    boxes = [o["box"] for o in sorted(answer["objects"], key=lambda o: o["name"])]
+    return np.asarray([*boxes, answer["robot_box"]], dtype=float).ravel()
+
+
+def medoid_answers(answers: dict[int, dict]) -> dict[str, int]:
+    """Per instruction, the episode whose answer's boxes are nearest all the others' (summed L1 distance), among
+    the answers that did not fall back and name the task's most common objects (a vector of one length)."""
+    chosen = {}
+    for task in dict.fromkeys(a["instruction"] for a in answers.values()):
+        grounded = {i: a for i, a in answers.items() if a["instruction"] == task and a["objects"] and a["robot_box"]}
+        if not grounded:
+            raise SystemExit(f"probe_frozen_answers: every training answer for {task!r} fell back; nothing to freeze")
+        names = [tuple(sorted(o["name"] for o in a["objects"])) for a in grounded.values()]
+        common = max(set(names), key=names.count)
+        episodes = [i for i, n in zip(grounded, names, strict=True) if n == common]
+        vectors = np.stack([answer_vector(grounded[i]) for i in episodes])
+        distances = np.abs(vectors[:, None] - vectors[None]).sum(axis=(1, 2))
+        chosen[task] = episodes[int(distances.argmin())]
+    return chosen
+
+
+def frozen_answers(record: dict, checkpoint: Path) -> dict:
+    """What the wrapped evaluation needs: the annotation set the cell trained on and, per task, the episode whose
+    answer every evaluation episode of that task gets."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_oci.annotations import annotations_dir
+
+    mllm = PreTrainedConfig.from_pretrained(checkpoint).mllm
+    root = training_data(record)
+    kept = set(training_episodes(record))
+    with (annotations_dir(root, mllm) / "annotations.jsonl").open() as lines:
+        answers = {a["episode_index"]: a for a in map(json.loads, lines) if a["episode_index"] in kept}
+    episodes = medoid_answers(answers)
+    return {"annotations_root": str(root), "mllm": asdict(mllm), "episodes": episodes}
+
+
+def freeze_answers(answers: dict[str, tuple[int, AugmentedInstruction]]) -> None:
+    """From now on in this process, the OCI preprocessor gives every new episode of a task `answers[task]` (the
+    training episode it came from, its answer) instead of asking its MLLM, and logs it as its own call would."""
+    from lerobot_oci.processor_oci import InstructionAugmentationStep
+
+    logger = logging.getLogger("probe_frozen_answers")
+
+    def frozen_ask(self, row, frame, task, state):
+        if task not in answers:
+            raise SystemExit(f"probe_frozen_answers: no frozen answer for {task!r}, only for {list(answers)}")
+        self.episodes += 1
+        episode, answer = answers[task]
+        text = answer.to_text(self.use_absolute_position, self.use_relative_position)
+        logger.info("OCI augment (frozen answer of training episode %d): episode %d (env %d): %s",
+                    episode, self.episodes, row, text)  # fmt: skip
+        return answer
+
+    InstructionAugmentationStep._ask = frozen_ask
+
+
+def eval_with_answers(answers_file: Path, lerobot_eval_args: list[str]) -> None:
+    """`lerobot-eval` with the answers file's frozen answers (`episodes` empty: the MLLM's own, the control), in
+    the evaluation's own process."""
+    from lerobot.scripts import lerobot_eval
+
+    from lerobot_oci.annotations import AnnotationStore
+    from lerobot_oci.mllm import MLLMConfig
+
+    spec = json.loads(answers_file.read_text())
+    if spec["episodes"]:
+        store = AnnotationStore.load(spec["annotations_root"], MLLMConfig(**spec["mllm"]))
+        freeze_answers({task: (i, store.get(i, task)) for task, i in spec["episodes"].items()})
+    sys.argv = ["lerobot-eval", *lerobot_eval_args]
+    lerobot_eval.main()
+
+
+def evaluate(path: Path, record: dict, out: Path, control: bool) -> dict:
+    """The record's evaluation again, every episode given its task's frozen answer (or, as the control, its own)."""
+    checkpoint = Path(record["checkpoint"])
+    cell = Cell(**record["cell"])
+    spec = frozen_answers(record, checkpoint)
+    if control:
+        spec["episodes"] = {}
+    answers_file = out / "answers" / f"{cell.key}.json"
+    answers_file.parent.mkdir(parents=True, exist_ok=True)
+    answers_file.write_text(json.dumps(spec, indent=1))
+    folder = out / "runs" / cell.key
+    shutil.rmtree(folder / "eval", ignore_errors=True)  # what a failed attempt left must not be read as this one's
+    folder.mkdir(parents=True, exist_ok=True)
+    # the record's own lerobot-eval flags (env, seeds, episodes), only the output elsewhere
+    flags = [f for f in record["commands"]["eval"].split()[1:] if not f.startswith("--output_dir=")]
+    command = ["python", str(Path(__file__).resolve()), EVAL_WITH, str(answers_file), *flags]
+    command.append(f"--output_dir={folder / 'eval'}")
+    start = time.monotonic()
+    run_logged(command, folder / "eval.log", threads=1)
+    seconds = round(time.monotonic() - start, 1)
+    per_task = successes_per_task(json.loads((folder / "eval" / "eval_info.json").read_text()))
+    result = cell_record(
+        cell,
+        per_task,
+        eval_seed=record["eval_seed"],
+        frozen_answers=None if control else spec["episodes"],
+        evaluated_from=str(path),
+        eval_seconds=seconds,
+        commands={"train": record["commands"]["train"], "eval": " ".join(command)},
+        checkpoint=str(checkpoint),
+        code=provenance(),
+    )
+    write_result(out / "cells" / f"{cell.key}.json", result)
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("records", type=Path, nargs="+", help="OCI cell records whose checkpoints are on this machine")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--control", action="store_true", help="each episode's own MLLM answer, through the wrapper")
+    parser.add_argument("--workers", type=int, default=2, help="evaluations at once (one thread each)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
+    records = {path: json.loads(path.read_text()) for path in args.records}
+    for path, record in records.items():
+        if not (Path(record["checkpoint"]) / "config.json").is_file():
+            raise SystemExit(f"probe_frozen_answers: {path}'s checkpoint {record['checkpoint']} is not on this machine")
+    todo = {p: r for p, r in records.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
+    failed = []
+    with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
+        jobs = {pool.submit(evaluate, p, r, args.out, args.control): r for p, r in todo.items()}
+        for job, record in jobs.items():
+            try:
+                result = job.result()
+                bar.set_postfix_str(
+                    f"{record['key']}: {result['success_rate']:.0%} (own answers {record['success_rate']:.0%})"
+                )
+            except CellFailed as error:  # the others go on; a rerun evaluates only the failed ones
+                failed.append(f"{record['key']}: {str(error).splitlines()[0]}")
+            bar.update()
+    if failed:
+        raise SystemExit(f"probe_frozen_answers: {len(failed)} evaluation(s) failed:\n" + "\n".join(failed))
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == [EVAL_WITH]:
+        eval_with_answers(Path(sys.argv[2]), sys.argv[3:])
+    else:
+        main()
