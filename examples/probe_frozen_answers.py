@@ -15,10 +15,11 @@ read did not make it; if it falls to plain's, they did.
     .venv/bin/python examples/pair_records.py --mine outputs/frozen_answers/cells/*.json \\
         --theirs examples/results/probe_long_tasks/oci_moved5_amp_pair-seed{3,4}.json
 
-`--control` gives every episode its own MLLM answer through the same wrapper: it must reproduce the record episode
-for episode. Writes OUT/cells/<cell>.json (a rerun skips those there) and OUT/answers/<cell>.json (the answers
-given); `lerobot-eval`'s log is OUT/runs/<cell>/eval.log, where each episode's line reads `OCI augment (frozen
-answer of training episode N)`.
+`--freeze text` gives each episode the frozen answer's boxes and directions with its own embedding, `--freeze
+embedding` the frozen embedding with its own text, which of the two the success hangs on; `--freeze nothing` (the
+control) its own answer through the same wrapper, which must reproduce the record episode for episode. Writes
+OUT/cells/<cell>.json (a rerun skips those there) and OUT/answers/<cell>.json (the answers given); `lerobot-eval`'s
+log is OUT/runs/<cell>/eval.log, where each episode's line reads `OCI augment (frozen <part> of training episode N)`.
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ from lerobot_oci.benchmark.runner import CellFailed, run_logged
 from lerobot_oci.instruction import AugmentedInstruction
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+FREEZE = ("answer", "text", "embedding", "nothing")
+"""What each episode gets of its task's frozen answer: all of it, its text (boxes and directions) with the
+episode's own embedding, its embedding with the episode's own text, or nothing (the control)."""
 
 EVAL_WITH = "--eval-with"
 """The first argument of this script's own run as `lerobot-eval` (`eval_with_answers`), then the answers file."""
@@ -97,49 +102,56 @@ def frozen_answers(record: dict, checkpoint: Path) -> dict:
     return {"annotations_root": str(root), "mllm": asdict(mllm), "episodes": episodes}
 
 
-def freeze_answers(answers: dict[str, tuple[int, AugmentedInstruction]]) -> None:
+def freeze_answers(answers: dict[str, tuple[int, AugmentedInstruction]], part: str = "answer") -> None:
     """From now on in this process, the OCI preprocessor gives every new episode of a task `answers[task]` (the
-    training episode it came from, its answer) instead of asking its MLLM, and logs it as its own call would."""
+    training episode it came from, its answer) in place of its MLLM's: the whole answer, or only its text (boxes
+    and directions; the episode's own embedding) or only its embedding (the episode's own text), and logs it."""
     from lerobot_oci.processor_oci import InstructionAugmentationStep
 
     logger = logging.getLogger("probe_frozen_answers")
+    own_ask = InstructionAugmentationStep._ask
 
     def frozen_ask(self, row, frame, task, state):
         if task not in answers:
             raise SystemExit(f"probe_frozen_answers: no frozen answer for {task!r}, only for {list(answers)}")
-        self.episodes += 1
-        episode, answer = answers[task]
+        episode, frozen = answers[task]
+        if part == "answer":
+            self.episodes += 1
+            answer = frozen
+        else:
+            own = own_ask(self, row, frame, task, state)  # the MLLM answers, and logs, as in any evaluation
+            text_from, embedding_from = (frozen, own) if part == "text" else (own, frozen)
+            answer = AugmentedInstruction(task, text_from.objects, text_from.robot_box, embedding_from.embedding)
         text = answer.to_text(self.use_absolute_position, self.use_relative_position)
-        logger.info("OCI augment (frozen answer of training episode %d): episode %d (env %d): %s",
-                    episode, self.episodes, row, text)  # fmt: skip
+        logger.info("OCI augment (frozen %s of training episode %d): episode %d (env %d): %s",
+                    part, episode, self.episodes, row, text)  # fmt: skip
         return answer
 
     InstructionAugmentationStep._ask = frozen_ask
 
 
 def eval_with_answers(answers_file: Path, lerobot_eval_args: list[str]) -> None:
-    """`lerobot-eval` with the answers file's frozen answers (`episodes` empty: the MLLM's own, the control), in
-    the evaluation's own process."""
+    """`lerobot-eval` with the answers file's frozen answers (or, freezing nothing, the MLLM's own), in the
+    evaluation's own process."""
     from lerobot.scripts import lerobot_eval
 
     from lerobot_oci.annotations import AnnotationStore
     from lerobot_oci.mllm import MLLMConfig
 
     spec = json.loads(answers_file.read_text())
-    if spec["episodes"]:
+    if spec["freeze"] != "nothing":
         store = AnnotationStore.load(spec["annotations_root"], MLLMConfig(**spec["mllm"]))
-        freeze_answers({task: (i, store.get(i, task)) for task, i in spec["episodes"].items()})
+        freeze_answers({task: (i, store.get(i, task)) for task, i in spec["episodes"].items()}, spec["freeze"])
     sys.argv = ["lerobot-eval", *lerobot_eval_args]
     lerobot_eval.main()
 
 
-def evaluate(path: Path, record: dict, out: Path, control: bool) -> dict:
-    """The record's evaluation again, every episode given its task's frozen answer (or, as the control, its own)."""
+def evaluate(path: Path, record: dict, out: Path, freeze: str) -> dict:
+    """The record's evaluation again, every episode given its task's frozen answer, text or embedding (or,
+    freezing nothing, its own)."""
     checkpoint = Path(record["checkpoint"])
     cell = Cell(**record["cell"])
-    spec = frozen_answers(record, checkpoint)
-    if control:
-        spec["episodes"] = {}
+    spec = frozen_answers(record, checkpoint) | {"freeze": freeze}
     answers_file = out / "answers" / f"{cell.key}.json"
     answers_file.parent.mkdir(parents=True, exist_ok=True)
     answers_file.write_text(json.dumps(spec, indent=1))
@@ -158,7 +170,8 @@ def evaluate(path: Path, record: dict, out: Path, control: bool) -> dict:
         cell,
         per_task,
         eval_seed=record["eval_seed"],
-        frozen_answers=None if control else spec["episodes"],
+        frozen=freeze,
+        frozen_answers=None if freeze == "nothing" else spec["episodes"],
         evaluated_from=str(path),
         eval_seconds=seconds,
         commands={"train": record["commands"]["train"], "eval": " ".join(command)},
@@ -173,7 +186,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("records", type=Path, nargs="+", help="OCI cell records whose checkpoints are on this machine")
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--control", action="store_true", help="each episode's own MLLM answer, through the wrapper")
+    parser.add_argument(
+        "--freeze", choices=FREEZE, default="answer", help="what of the frozen answer each episode gets"
+    )
     parser.add_argument("--workers", type=int, default=2, help="evaluations at once (one thread each)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
@@ -184,7 +199,7 @@ def main(argv: list[str] | None = None) -> None:
     todo = {p: r for p, r in records.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
     failed = []
     with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
-        jobs = {pool.submit(evaluate, p, r, args.out, args.control): r for p, r in todo.items()}
+        jobs = {pool.submit(evaluate, p, r, args.out, args.freeze): r for p, r in todo.items()}
         for job, record in jobs.items():
             try:
                 result = job.result()

@@ -645,21 +645,14 @@ def test_the_frozen_answer_of_a_task_is_its_medoid_among_the_grounded_answers_na
         medoid({3: _answer(3, "open", None)})
 
 
-def test_frozen_answers_replace_the_mllms_answer_of_every_new_episode_of_their_task(monkeypatch):
-    from dataclasses import asdict
-
-    from lerobot.lerobot_types import TransitionKey
+@pytest.fixture(scope="module")
+def first_frame_transition():
+    """The transition of a rollout's first frame of the microwave task, as the OCI preprocessor gets it."""
     from lerobot.processor import create_transition
     from lerobot.utils.constants import OBS_ENV_STATE
 
     from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
-    from lerobot_oci.episodes import start_rollout
-    from lerobot_oci.instruction import AugmentedInstruction
-    from lerobot_oci.mllm import MLLMConfig
-    from lerobot_oci.processor_oci import InstructionAugmentationStep
 
-    monkeypatch.syspath_prepend(str(EXAMPLES))
-    monkeypatch.setattr(InstructionAugmentationStep, "_ask", InstructionAugmentationStep._ask)  # undone afterwards
     env = FrankaKitchenEnv(task="microwave", camera_views="left", image_size=32)
     try:
         observation = env.reset(seed=0)[0]
@@ -668,18 +661,56 @@ def test_frozen_answers_replace_the_mllms_answer_of_every_new_episode_of_their_t
         env.close()
     image = torch.as_tensor(observation["pixels"]["left"]).permute(2, 0, 1).float()[None] / 255
     state = torch.as_tensor(observation["environment_state"], dtype=torch.float32)[None]
-    transition = create_transition(
+    return create_transition(
         observation={"observation.images.left": image, OBS_ENV_STATE: state}, complementary_data={"task": [task]}
     )
-    step = InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="sim")))
-    start_rollout()
-    own = step(transition)[TransitionKey.COMPLEMENTARY_DATA]["task"]
-    frozen = AugmentedInstruction.from_boxes(task, {"microwave": (0.1, 0.2, 0.3, 0.4)}, robot_box=(0.5, 0.3, 0.9, 0.9))
-    assert own != [frozen.to_text()], "the simulator's boxes are not the frozen ones"
-    _example("probe_frozen_answers").freeze_answers({task: (7, frozen)})
-    start_rollout()
-    assert step(transition)[TransitionKey.COMPLEMENTARY_DATA]["task"] == [frozen.to_text()]
-    start_rollout()
+
+
+@pytest.fixture(scope="module")
+def tiny_augmentation_step():
+    """The OCI preprocessor's augmentation step with the embedded `tiny` MLLM (loaded once: it takes seconds)."""
+    from dataclasses import asdict
+
+    from lerobot_oci.mllm import MLLMConfig
+    from lerobot_oci.processor_oci import InstructionAugmentationStep
+
+    return InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="tiny")))
+
+
+@pytest.mark.parametrize("part", ["answer", "text", "embedding"])
+def test_frozen_answers_replace_what_the_mllm_says_in_every_new_episode_of_their_task(
+    first_frame_transition, tiny_augmentation_step, part, monkeypatch
+):
+    from lerobot.lerobot_types import TransitionKey
+    from lerobot.processor import create_transition
+
+    from lerobot_oci.constants import OBS_MLLM_EMBEDDING
+    from lerobot_oci.episodes import start_rollout
+    from lerobot_oci.instruction import AugmentedInstruction
+    from lerobot_oci.processor_oci import InstructionAugmentationStep
+
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    monkeypatch.setattr(InstructionAugmentationStep, "_ask", InstructionAugmentationStep._ask)  # undone afterwards
+    transition = first_frame_transition
+    (task,) = transition[TransitionKey.COMPLEMENTARY_DATA]["task"]
+    step = tiny_augmentation_step
+    embedding_shape = (step.mllm_config.embedding_tokens, step._backend.embedding_dim)
+
+    def answer(transition):
+        start_rollout()
+        out = step(transition)
+        return out[TransitionKey.COMPLEMENTARY_DATA]["task"], out[TransitionKey.OBSERVATION][OBS_MLLM_EMBEDDING]
+
+    own_text, own_embedding = answer(transition)
+    frozen = AugmentedInstruction.from_boxes(
+        task, {"microwave": (0.1, 0.2, 0.3, 0.4)}, (0.5, 0.3, 0.9, 0.9), embedding=np.full(embedding_shape, 0.5)
+    )
+    assert own_text != [frozen.to_text()] and not torch.equal(own_embedding[0], torch.full(embedding_shape, 0.5))
+    _example("probe_frozen_answers").freeze_answers({task: (7, frozen)}, part)
+    text, embedding = answer(transition)
+    assert text == ([own_text[0]] if part == "embedding" else [frozen.to_text()])
+    expected = own_embedding[0] if part == "text" else torch.full(embedding_shape, 0.5)
+    torch.testing.assert_close(embedding[0], expected.to(embedding.dtype))
     other = create_transition(observation=transition[TransitionKey.OBSERVATION], complementary_data={"task": ["x"]})
     with pytest.raises(SystemExit, match="no frozen answer for 'x'"):
-        step(other)
+        answer(other)
