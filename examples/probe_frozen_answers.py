@@ -16,8 +16,10 @@ read did not make it; if it falls to plain's, they did.
         --theirs examples/results/probe_long_tasks/oci_moved5_amp_pair-seed{3,4}.json
 
 `--freeze text` gives each episode the frozen answer's boxes and directions with its own embedding, `--freeze
-embedding` the frozen embedding with its own text, which of the two the success hangs on; `--freeze nothing` (the
-control) its own answer through the same wrapper, which must reproduce the record episode for episode. Writes
+embedding` the frozen embedding with its own text, which of the two the success hangs on. Two controls: `--freeze
+nearest` gives each episode the training answer whose boxes are nearest its own answer's (a training answer in
+place of its own, as with the medoid, but one that fits its kitchen), and `--freeze nothing` its own answer through
+the same wrapper, which must reproduce the record episode for episode. Writes
 OUT/cells/<cell>.json (a rerun skips those there) and OUT/answers/<cell>.json (the answers given); `lerobot-eval`'s
 log is OUT/runs/<cell>/eval.log, where each episode's line reads `OCI augment (frozen <part> of training episode N)`.
 """
@@ -47,9 +49,10 @@ from lerobot_oci.instruction import AugmentedInstruction
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-FREEZE = ("answer", "text", "embedding", "nothing")
+FREEZE = ("answer", "text", "embedding", "nearest", "nothing")
 """What each episode gets of its task's frozen answer: all of it, its text (boxes and directions) with the
-episode's own embedding, its embedding with the episode's own text, or nothing (the control)."""
+episode's own embedding, its embedding with the episode's own text; or the training answer nearest its own (the
+control for a training answer in place of the episode's own), or nothing (the control for the wrapper)."""
 
 EVAL_WITH = "--eval-with"
 """The first argument of this script's own run as `lerobot-eval` (`eval_with_answers`), then the answers file."""
@@ -69,26 +72,46 @@ def answer_vector(answer: dict) -> np.ndarray:
     return np.asarray([*boxes, answer["robot_box"]], dtype=float).ravel()
 
 
-def medoid_answers(answers: dict[int, dict]) -> dict[str, int]:
-    """Per instruction, the episode whose answer's boxes are nearest all the others' (summed L1 distance), among
-    the answers that did not fall back and name the task's most common objects (a vector of one length)."""
-    chosen = {}
+def grounded_candidates(answers: dict[int, dict]) -> dict[str, list[int]]:
+    """Per instruction, the episodes whose answer did not fall back and names the task's most common objects (so
+    their boxes make vectors of one length): what a frozen answer is drawn from."""
+    candidates = {}
     for task in dict.fromkeys(a["instruction"] for a in answers.values()):
         grounded = {i: a for i, a in answers.items() if a["instruction"] == task and a["objects"] and a["robot_box"]}
         if not grounded:
             raise SystemExit(f"probe_frozen_answers: every training answer for {task!r} fell back; nothing to freeze")
-        names = [tuple(sorted(o["name"] for o in a["objects"])) for a in grounded.values()]
-        common = max(set(names), key=names.count)
-        episodes = [i for i, n in zip(grounded, names, strict=True) if n == common]
-        vectors = np.stack([answer_vector(grounded[i]) for i in episodes])
+        names = {i: object_names(a) for i, a in grounded.items()}
+        common = max(set(names.values()), key=list(names.values()).count)
+        candidates[task] = [i for i, n in names.items() if n == common]
+    return candidates
+
+
+def object_names(answer: dict) -> tuple[str, ...]:
+    return tuple(sorted(o["name"] for o in answer["objects"]))
+
+
+def medoid_answers(answers: dict[int, dict]) -> dict[str, int]:
+    """Per instruction, the candidate episode whose answer's boxes are nearest all the others' (summed L1)."""
+    chosen = {}
+    for task, episodes in grounded_candidates(answers).items():
+        vectors = np.stack([answer_vector(answers[i]) for i in episodes])
         distances = np.abs(vectors[:, None] - vectors[None]).sum(axis=(1, 2))
         chosen[task] = episodes[int(distances.argmin())]
     return chosen
 
 
+def nearest_answer(own: dict, candidates: dict[int, dict]) -> int | None:
+    """The candidate whose boxes are nearest (L1) an episode's own answer's, or None where the own answer fell back
+    or names other objects than the candidates do (no distance between them)."""
+    names = {object_names(a) for a in candidates.values()}
+    if not own["objects"] or not own["robot_box"] or names != {object_names(own)}:
+        return None
+    return min(candidates, key=lambda i: np.abs(answer_vector(candidates[i]) - answer_vector(own)).sum())
+
+
 def frozen_answers(record: dict, checkpoint: Path) -> dict:
     """What the wrapped evaluation needs: the annotation set the cell trained on and, per task, the episode whose
-    answer every evaluation episode of that task gets."""
+    answer every evaluation episode of that task gets and the candidates it was chosen from."""
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_oci.annotations import annotations_dir
@@ -98,14 +121,24 @@ def frozen_answers(record: dict, checkpoint: Path) -> dict:
     kept = set(training_episodes(record))
     with (annotations_dir(root, mllm) / "annotations.jsonl").open() as lines:
         answers = {a["episode_index"]: a for a in map(json.loads, lines) if a["episode_index"] in kept}
-    episodes = medoid_answers(answers)
-    return {"annotations_root": str(root), "mllm": asdict(mllm), "episodes": episodes}
+    return {
+        "annotations_root": str(root),
+        "mllm": asdict(mllm),
+        "episodes": medoid_answers(answers),
+        "candidates": grounded_candidates(answers),
+    }
 
 
-def freeze_answers(answers: dict[str, tuple[int, AugmentedInstruction]], part: str = "answer") -> None:
+def freeze_answers(
+    answers: dict[str, tuple[int, AugmentedInstruction]],
+    part: str = "answer",
+    candidates: dict[str, dict[int, AugmentedInstruction]] | None = None,
+) -> None:
     """From now on in this process, the OCI preprocessor gives every new episode of a task `answers[task]` (the
     training episode it came from, its answer) in place of its MLLM's: the whole answer, or only its text (boxes
-    and directions; the episode's own embedding) or only its embedding (the episode's own text), and logs it."""
+    and directions; the episode's own embedding) or only its embedding (the episode's own text); or, for `nearest`,
+    the whole answer of the task's candidate nearest the episode's own (`answers[task]` where there is none). Each
+    is logged."""
     from lerobot_oci.processor_oci import InstructionAugmentationStep
 
     logger = logging.getLogger("probe_frozen_answers")
@@ -120,8 +153,13 @@ def freeze_answers(answers: dict[str, tuple[int, AugmentedInstruction]], part: s
             answer = frozen
         else:
             own = own_ask(self, row, frame, task, state)  # the MLLM answers, and logs, as in any evaluation
-            text_from, embedding_from = (frozen, own) if part == "text" else (own, frozen)
-            answer = AugmentedInstruction(task, text_from.objects, text_from.robot_box, embedding_from.embedding)
+            if part == "nearest":
+                pool = candidates[task]
+                found = nearest_answer(own.to_record(), {i: a.to_record() for i, a in pool.items()})
+                episode, answer = (episode, frozen) if found is None else (found, pool[found])
+            else:
+                text_from, embedding_from = (frozen, own) if part == "text" else (own, frozen)
+                answer = AugmentedInstruction(task, text_from.objects, text_from.robot_box, embedding_from.embedding)
         text = answer.to_text(self.use_absolute_position, self.use_relative_position)
         logger.info("OCI augment (frozen %s of training episode %d): episode %d (env %d): %s",
                     part, episode, self.episodes, row, text)  # fmt: skip
@@ -141,7 +179,9 @@ def eval_with_answers(answers_file: Path, lerobot_eval_args: list[str]) -> None:
     spec = json.loads(answers_file.read_text())
     if spec["freeze"] != "nothing":
         store = AnnotationStore.load(spec["annotations_root"], MLLMConfig(**spec["mllm"]))
-        freeze_answers({task: (i, store.get(i, task)) for task, i in spec["episodes"].items()}, spec["freeze"])
+        answers = {task: (i, store.get(i, task)) for task, i in spec["episodes"].items()}
+        candidates = {task: {i: store.get(i, task) for i in pool} for task, pool in spec["candidates"].items()}
+        freeze_answers(answers, spec["freeze"], candidates)
     sys.argv = ["lerobot-eval", *lerobot_eval_args]
     lerobot_eval.main()
 

@@ -629,6 +629,16 @@ def _answer(episode: int, task: str, x: float | None, name: str = "microwave") -
     return {"episode_index": episode, "instruction": task, "objects": objects, "robot_box": [0.5, 0.3, 0.9, 0.9]}
 
 
+def test_the_nearest_training_answer_is_the_one_whose_boxes_are_nearest_and_none_without_boxes_to_compare(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    nearest = _example("probe_frozen_answers").nearest_answer
+    candidates = {0: _answer(0, "open", 0.10), 1: _answer(1, "open", 0.20), 2: _answer(2, "open", 0.30)}
+    assert nearest(_answer(9, "open", 0.24), candidates) == 1  # L1 distances 0.28, 0.08, 0.12 (x twice)
+    assert nearest(_answer(9, "open", 0.29), candidates) == 2
+    assert nearest(_answer(9, "open", None), candidates) is None, "a fallback has no boxes"
+    assert nearest(_answer(9, "open", 0.2, name="oven"), candidates) is None, "other objects: no distance"
+
+
 def test_the_frozen_answer_of_a_task_is_its_medoid_among_the_grounded_answers_naming_its_usual_objects(monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))  # it shares probe_more_episodes.py's reading of a record
     medoid = _example("probe_frozen_answers").medoid_answers
@@ -677,7 +687,7 @@ def tiny_augmentation_step():
     return InstructionAugmentationStep(mllm=asdict(MLLMConfig(backend="tiny")))
 
 
-@pytest.mark.parametrize("part", ["answer", "text", "embedding"])
+@pytest.mark.parametrize("part", ["answer", "text", "embedding", "nearest"])
 def test_frozen_answers_replace_what_the_mllm_says_in_every_new_episode_of_their_task(
     first_frame_transition, tiny_augmentation_step, part, monkeypatch
 ):
@@ -706,11 +716,19 @@ def test_frozen_answers_replace_what_the_mllm_says_in_every_new_episode_of_their
         task, {"microwave": (0.1, 0.2, 0.3, 0.4)}, (0.5, 0.3, 0.9, 0.9), embedding=np.full(embedding_shape, 0.5)
     )
     assert own_text != [frozen.to_text()] and not torch.equal(own_embedding[0], torch.full(embedding_shape, 0.5))
-    _example("probe_frozen_answers").freeze_answers({task: (7, frozen)}, part)
+    own = AugmentedInstruction.from_text(own_text[0])
+    near = AugmentedInstruction.from_boxes(  # a training answer 0.002 from the episode's own, for `nearest`
+        task,
+        {o.name: tuple(v + 0.002 for v in o.box) for o in own.objects},
+        tuple(v + 0.002 for v in own.robot_box),
+        embedding=np.full(embedding_shape, 0.25),
+    )
+    _example("probe_frozen_answers").freeze_answers({task: (7, frozen)}, part, {task: {7: frozen, 8: near}})
     text, embedding = answer(transition)
-    assert text == ([own_text[0]] if part == "embedding" else [frozen.to_text()])
-    expected = own_embedding[0] if part == "text" else torch.full(embedding_shape, 0.5)
-    torch.testing.assert_close(embedding[0], expected.to(embedding.dtype))
+    expected_text = {"embedding": own_text[0], "nearest": near.to_text()}.get(part, frozen.to_text())
+    assert text == [expected_text]
+    expected = {"text": own_embedding[0], "nearest": torch.full(embedding_shape, 0.25)}
+    torch.testing.assert_close(embedding[0], expected.get(part, torch.full(embedding_shape, 0.5)).to(embedding.dtype))
     other = create_transition(observation=transition[TransitionKey.OBSERVATION], complementary_data={"task": ["x"]})
     with pytest.raises(SystemExit, match="no frozen answer for 'x'"):
         answer(other)
