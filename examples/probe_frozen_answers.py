@@ -9,18 +9,21 @@ the arm's state still tell the policy where things are; only the MLLM's per-epis
 Each episode pairs with the record's own episode of the same seed, so if the success holds, the positions the MLLM
 read did not make it; if it falls to plain's, they did.
 
+    R=examples/results/probe_long_tasks
     .venv/bin/python examples/probe_frozen_answers.py --out outputs/frozen_answers \\
-        examples/results/probe_long_tasks/oci_moved5_amp_pair-seed{3,4}.json
-    # then pair them with their own records, or with plain's
+        $R/oci_moved5_amp_pair-seed{3,4}.json --plain $R/plain_moved5_amp_pair-seed{3,4}.json
+    # episode by episode against their own records, or plain's
     .venv/bin/python examples/pair_records.py --mine outputs/frozen_answers/cells/*.json \\
-        --theirs examples/results/probe_long_tasks/oci_moved5_amp_pair-seed{3,4}.json
+        --theirs $R/oci_moved5_amp_pair-seed{3,4}.json
 
 `--freeze text` gives each episode the frozen answer's boxes and directions with its own embedding, `--freeze
 embedding` the frozen embedding with its own text, which of the two the success hangs on. Two controls: `--freeze
 nearest` gives each episode the training answer whose boxes are nearest its own answer's (a training answer in
 place of its own, as with the medoid, but one that fits its kitchen), and `--freeze nothing` its own answer through
 the same wrapper, which must reproduce the record episode for episode. Writes
-OUT/cells/<cell>.json (a rerun skips those there) and OUT/answers/<cell>.json (the answers given); `lerobot-eval`'s
+OUT/cells/<cell>.json (a rerun skips those there, so with every record evaluated it only remakes the report, on any
+machine), OUT/answers/<cell>.json (the answers given) and OUT/results.{md,png}: each seed's success with its own
+answers, frozen and plain's (`--plain`), and the mean differences with a t-test over the seeds. `lerobot-eval`'s
 log is OUT/runs/<cell>/eval.log, where each episode's line reads `OCI augment (frozen <part> of training episode N)`.
 """
 
@@ -32,6 +35,7 @@ import logging
 import os
 import re
 import shutil
+import statistics
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -43,6 +47,7 @@ from probe_more_episodes import training_data
 from tqdm import tqdm
 
 from lerobot_oci.benchmark.cells import Cell, cell_record, successes_per_task, write_result
+from lerobot_oci.benchmark.paired import seed_t_test
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.runner import CellFailed, run_logged
 from lerobot_oci.instruction import AugmentedInstruction
@@ -222,6 +227,62 @@ def evaluate(path: Path, record: dict, out: Path, freeze: str) -> dict:
     return result
 
 
+def seed_table(frozen: list[dict], own: list[dict], plain: list[dict]) -> dict:
+    """Per training seed, the success (%) with frozen answers, with the episodes' own (the records evaluated
+    again) and plain's where a plain record of that seed is given; and over the seeds the mean of frozen - own and
+    frozen - plain with the t-test's p (the seeds are the sample, `paired.py`)."""
+    by_seed = {name: {r["cell"]["seed"]: 100 * r["success_rate"] for r in rows} for name, rows in
+               (("frozen", frozen), ("own", own), ("plain", plain))}  # fmt: skip
+    seeds = sorted(by_seed["frozen"])
+    table = {"seeds": {s: {name: by_seed[name].get(s) for name in by_seed} for s in seeds}}
+    for other in ("own", "plain"):
+        differences = [by_seed["frozen"][s] - by_seed[other][s] for s in seeds if s in by_seed[other]]
+        table[f"frozen - {other}"] = {
+            "mean": statistics.fmean(differences) if differences else None,
+            "seeds": len(differences),
+            "p": seed_t_test(differences),
+        }
+    return table
+
+
+def write_report(table: dict, freeze: str, out: Path) -> None:
+    """OUT/results.md (the seeds' table) and OUT/results.png (each seed's three bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def cell(value):
+        return "–" if value is None else f"{value:.0f}"
+
+    lines = [f"Frozen {freeze} (`probe_frozen_answers.py`): success % per training seed.", "",
+             "| seed | own answers | frozen | plain |", "|---|---|---|---|"]  # fmt: skip
+    lines += [
+        f"| {s} | {cell(r['own'])} | {cell(r['frozen'])} | {cell(r['plain'])} |" for s, r in table["seeds"].items()
+    ]
+    for name in ("frozen - own", "frozen - plain"):
+        figures = table[name]
+        if figures["seeds"]:
+            p = "" if figures["p"] is None else f", t-test over the seeds p = {figures['p']:.3f}"
+            lines.append(f"\n{name}: mean {figures['mean']:+.1f} points over {figures['seeds']} seeds{p}")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    seeds = list(table["seeds"])
+    figure, axes = plt.subplots(figsize=(max(6, 0.9 * len(seeds) + 2), 3.5))
+    for offset, (name, label) in zip((-0.27, 0, 0.27), (("own", "own answers"), ("frozen", f"frozen {freeze}"),
+                                                        ("plain", "plain instruction")), strict=True):  # fmt: skip
+        values = [table["seeds"][s][name] for s in seeds]
+        shown = [i for i, v in enumerate(values) if v is not None]
+        axes.bar([i + offset for i in shown], [values[i] for i in shown], width=0.27, label=label)
+    axes.set_xticks(range(len(seeds)), [f"seed {s}" for s in seeds])
+    axes.set_ylabel("success %")
+    axes.set_ylim(0, 100)
+    axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncols=3, fontsize="small")
+    axes.set_title("OCI: each episode's own MLLM answer against a frozen one, and plain")
+    figure.tight_layout()
+    figure.savefig(out / "results.png", dpi=120)
+    plt.close(figure)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("records", type=Path, nargs="+", help="OCI cell records whose checkpoints are on this machine")
@@ -230,13 +291,14 @@ def main(argv: list[str] | None = None) -> None:
         "--freeze", choices=FREEZE, default="answer", help="what of the frozen answer each episode gets"
     )
     parser.add_argument("--workers", type=int, default=2, help="evaluations at once (one thread each)")
+    parser.add_argument("--plain", type=Path, nargs="*", default=[], help="plain records of the same seeds, to show")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", force=True)
     records = {path: json.loads(path.read_text()) for path in args.records}
-    for path, record in records.items():
+    todo = {p: r for p, r in records.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
+    for path, record in todo.items():  # those already evaluated are reported from their records alone
         if not (Path(record["checkpoint"]) / "config.json").is_file():
             raise SystemExit(f"probe_frozen_answers: {path}'s checkpoint {record['checkpoint']} is not on this machine")
-    todo = {p: r for p, r in records.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
     failed = []
     with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
         jobs = {pool.submit(evaluate, p, r, args.out, args.freeze): r for p, r in todo.items()}
@@ -251,6 +313,10 @@ def main(argv: list[str] | None = None) -> None:
             bar.update()
     if failed:
         raise SystemExit(f"probe_frozen_answers: {len(failed)} evaluation(s) failed:\n" + "\n".join(failed))
+    frozen = [json.loads((args.out / "cells" / f"{r['key']}.json").read_text()) for r in records.values()]
+    plain = [json.loads(path.read_text()) for path in args.plain]
+    write_report(seed_table(frozen, list(records.values()), plain), args.freeze, args.out)
+    print((args.out / "results.md").read_text())
 
 
 if __name__ == "__main__":

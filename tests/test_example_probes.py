@@ -732,3 +732,23 @@ def test_frozen_answers_replace_what_the_mllm_says_in_every_new_episode_of_their
     other = create_transition(observation=transition[TransitionKey.OBSERVATION], complementary_data={"task": ["x"]})
     with pytest.raises(SystemExit, match="no frozen answer for 'x'"):
         answer(other)
+
+
+def test_the_frozen_answers_table_differences_each_seed_against_its_own_record_and_plains(monkeypatch, tmp_path):
+    import math
+
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    probe = _example("probe_frozen_answers")
+
+    def records(rates: dict[int, float]) -> list[dict]:
+        return [{"cell": {"seed": seed}, "success_rate": rate} for seed, rate in rates.items()]
+
+    table = probe.seed_table(records({0: 0.5, 1: 0.6}), records({0: 0.7, 1: 0.64}), records({0: 0.4}))
+    assert table["seeds"][1] == {"frozen": 60, "own": 64, "plain": None}
+    against_own = table["frozen - own"]  # differences -20 and -4: t = -12 / (11.31 / sqrt 2) = -1.5, 1 degree
+    assert against_own["mean"] == pytest.approx(-12) and against_own["seeds"] == 2
+    assert against_own["p"] == pytest.approx(1 - 2 * math.atan(1.5) / math.pi)  # Student's t with 1 degree: Cauchy
+    assert table["frozen - plain"] == {"mean": pytest.approx(10), "seeds": 1, "p": None}, "one seed: no test"
+    probe.write_report(table, "answer", tmp_path)
+    assert "| 1 | 64 | 60 | – |" in (tmp_path / "results.md").read_text()
+    assert (tmp_path / "results.png").stat().st_size > 0
