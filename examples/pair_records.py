@@ -76,14 +76,14 @@ def pair(mine: dict[Episode, bool], theirs: dict[Episode, bool]) -> dict:
     }
 
 
-def _p_relation(p: float) -> str:
+def p_relation(p: float) -> str:
     """A p as it reads after the letter p: "< 0.001", or "= 0.127"."""
     return "< 0.001" if p < 0.001 else f"= {p:.3f}"
 
 
 def _p_value(p: float) -> str:
     """A p as the table's column holds it: "< 0.001", or "0.127"."""
-    return _p_relation(p).removeprefix("= ")
+    return p_relation(p).removeprefix("= ")
 
 
 def table(pairs: dict) -> str:
@@ -97,7 +97,7 @@ def table(pairs: dict) -> str:
     by_seed = ", ".join(f"seed {seed} {difference:+.1f}" for seed, difference in seeds["by_seed"].items())
     spread = "" if seeds["sd"] is None else f" (sd {seeds['sd']:.1f})"
     if (p := seeds["p"]) is not None:
-        spread += f", t-test over the seeds p {_p_relation(p)}"
+        spread += f", t-test over the seeds p {p_relation(p)}"
     lines.append(f"\nmine - theirs by training seed: {by_seed}; mean {seeds['mean']:+.1f}{spread}")
     return "\n".join(lines)
 

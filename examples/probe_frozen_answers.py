@@ -43,6 +43,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from pair_records import p_relation
 from probe_more_episodes import training_data
 from tqdm import tqdm
 
@@ -229,12 +230,16 @@ def evaluate(path: Path, record: dict, out: Path, freeze: str) -> dict:
 
 def seed_table(frozen: list[dict], own: list[dict], plain: list[dict]) -> dict:
     """Per training seed, the success (%) with frozen answers, with the episodes' own (the records evaluated
-    again) and plain's where a plain record of that seed is given; and over the seeds the mean of frozen - own and
-    frozen - plain with the t-test's p (the seeds are the sample, `paired.py`)."""
+    again) and plain's where a plain record of that seed is given; each one's mean over its seeds; and the mean of
+    frozen - own and frozen - plain over the seeds both have, with the t-test's p (the seeds are the sample,
+    `paired.py`)."""
     by_seed = {name: {r["cell"]["seed"]: 100 * r["success_rate"] for r in rows} for name, rows in
                (("frozen", frozen), ("own", own), ("plain", plain))}  # fmt: skip
     seeds = sorted(by_seed["frozen"])
-    table = {"seeds": {s: {name: by_seed[name].get(s) for name in by_seed} for s in seeds}}
+    table = {
+        "seeds": {s: {name: by_seed[name].get(s) for name in by_seed} for s in seeds},
+        "mean": {name: statistics.fmean(rates.values()) if rates else None for name, rates in by_seed.items()},
+    }
     for other in ("own", "plain"):
         differences = [by_seed["frozen"][s] - by_seed[other][s] for s in seeds if s in by_seed[other]]
         table[f"frozen - {other}"] = {
@@ -252,18 +257,20 @@ def write_report(table: dict, freeze: str, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def cell(value):
-        return "–" if value is None else f"{value:.0f}"
+    def cell(value, digits=0):
+        return "–" if value is None else f"{value:.{digits}f}"
 
     lines = [f"Frozen {freeze} (`probe_frozen_answers.py`): success % per training seed.", "",
              "| seed | own answers | frozen | plain |", "|---|---|---|---|"]  # fmt: skip
     lines += [
         f"| {s} | {cell(r['own'])} | {cell(r['frozen'])} | {cell(r['plain'])} |" for s, r in table["seeds"].items()
     ]
+    mean = table["mean"]
+    lines.append(f"| mean | {cell(mean['own'], 1)} | {cell(mean['frozen'], 1)} | {cell(mean['plain'], 1)} |")
     for name in ("frozen - own", "frozen - plain"):
         figures = table[name]
         if figures["seeds"]:
-            p = "" if figures["p"] is None else f", t-test over the seeds p = {figures['p']:.3f}"
+            p = "" if figures["p"] is None else f", t-test over the seeds p {p_relation(figures['p'])}"
             lines.append(f"\n{name}: mean {figures['mean']:+.1f} points over {figures['seeds']} seeds{p}")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     seeds = list(table["seeds"])

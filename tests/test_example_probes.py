@@ -745,10 +745,12 @@ def test_the_frozen_answers_table_differences_each_seed_against_its_own_record_a
 
     table = probe.seed_table(records({0: 0.5, 1: 0.6}), records({0: 0.7, 1: 0.64}), records({0: 0.4}))
     assert table["seeds"][1] == {"frozen": 60, "own": 64, "plain": None}
+    assert table["mean"] == {"frozen": pytest.approx(55), "own": pytest.approx(67), "plain": pytest.approx(40)}
     against_own = table["frozen - own"]  # differences -20 and -4: t = -12 / (11.31 / sqrt 2) = -1.5, 1 degree
     assert against_own["mean"] == pytest.approx(-12) and against_own["seeds"] == 2
     assert against_own["p"] == pytest.approx(1 - 2 * math.atan(1.5) / math.pi)  # Student's t with 1 degree: Cauchy
     assert table["frozen - plain"] == {"mean": pytest.approx(10), "seeds": 1, "p": None}, "one seed: no test"
     probe.write_report(table, "answer", tmp_path)
-    assert "| 1 | 64 | 60 | – |" in (tmp_path / "results.md").read_text()
+    assert "| 1 | 64 | 60 | – |" in (report := (tmp_path / "results.md").read_text())
+    assert "| mean | 67.0 | 55.0 | 40.0 |" in report
     assert (tmp_path / "results.png").stat().st_size > 0
