@@ -6,8 +6,8 @@ embedding feature reuse reads carry where this episode's kitchen is. This evalua
 embedding) of one training episode of its task: the medoid of that task's answers in the cell's training data (the
 one whose boxes, the robot's included, lie nearest all the others'), an answer the policy trained on. The image and
 the arm's state still tell the policy where things are; only the MLLM's per-episode reading of the scene is gone.
-Each episode pairs with the record's own episode of the same seed, so if the success holds, the positions the MLLM
-read did not make it; if it falls to plain's, they did.
+Each episode pairs with the record's own episode of the same seed: if the success holds, what the MLLM read of the
+episode did not make it; if it falls, it did.
 
     R=examples/results/probe_long_tasks
     .venv/bin/python examples/probe_frozen_answers.py --out outputs/frozen_answers \\
@@ -120,12 +120,12 @@ def frozen_answers(record: dict, checkpoint: Path) -> dict:
     answer every evaluation episode of that task gets and the candidates it was chosen from."""
     from lerobot.configs.policies import PreTrainedConfig
 
-    from lerobot_oci.annotations import annotations_dir
+    from lerobot_oci.annotations import RECORDS_FILE, annotations_dir
 
     mllm = PreTrainedConfig.from_pretrained(checkpoint).mllm
     root = training_data(record)
     kept = set(training_episodes(record))
-    with (annotations_dir(root, mllm) / "annotations.jsonl").open() as lines:
+    with (annotations_dir(root, mllm) / RECORDS_FILE).open() as lines:
         answers = {a["episode_index"]: a for a in map(json.loads, lines) if a["episode_index"] in kept}
     return {
         "annotations_root": str(root),
