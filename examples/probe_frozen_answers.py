@@ -34,23 +34,21 @@ import json
 import logging
 import os
 import re
-import shutil
 import statistics
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from pair_records import p_relation
-from probe_more_episodes import training_data
+from probe_more_episodes import check_checkpoint_here, training_data
 from tqdm import tqdm
 
-from lerobot_oci.benchmark.cells import Cell, cell_record, successes_per_task, write_result
+from lerobot_oci.benchmark.cells import Cell, cell_record, write_result
 from lerobot_oci.benchmark.paired import seed_t_test
 from lerobot_oci.benchmark.provenance import provenance
-from lerobot_oci.benchmark.runner import CellFailed, run_logged
+from lerobot_oci.benchmark.runner import CellFailed, run_evaluation
 from lerobot_oci.instruction import AugmentedInstruction
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -96,10 +94,11 @@ def object_names(answer: dict) -> tuple[str, ...]:
     return tuple(sorted(o["name"] for o in answer["objects"]))
 
 
-def medoid_answers(answers: dict[int, dict]) -> dict[str, int]:
-    """Per instruction, the candidate episode whose answer's boxes are nearest all the others' (summed L1)."""
+def medoid_answers(answers: dict[int, dict], candidates: dict[str, list[int]]) -> dict[str, int]:
+    """Per instruction, the candidate episode (`grounded_candidates`) whose answer's boxes are nearest all the
+    others' (summed L1)."""
     chosen = {}
-    for task, episodes in grounded_candidates(answers).items():
+    for task, episodes in candidates.items():
         vectors = np.stack([answer_vector(answers[i]) for i in episodes])
         distances = np.abs(vectors[:, None] - vectors[None]).sum(axis=(1, 2))
         chosen[task] = episodes[int(distances.argmin())]
@@ -127,11 +126,12 @@ def frozen_answers(record: dict, checkpoint: Path) -> dict:
     kept = set(training_episodes(record))
     with (annotations_dir(root, mllm) / RECORDS_FILE).open() as lines:
         answers = {a["episode_index"]: a for a in map(json.loads, lines) if a["episode_index"] in kept}
+    candidates = grounded_candidates(answers)
     return {
         "annotations_root": str(root),
         "mllm": asdict(mllm),
-        "episodes": medoid_answers(answers),
-        "candidates": grounded_candidates(answers),
+        "episodes": medoid_answers(answers, candidates),
+        "candidates": candidates,
     }
 
 
@@ -202,16 +202,11 @@ def evaluate(path: Path, record: dict, out: Path, freeze: str) -> dict:
     answers_file.parent.mkdir(parents=True, exist_ok=True)
     answers_file.write_text(json.dumps(spec, indent=1))
     folder = out / "runs" / cell.key
-    shutil.rmtree(folder / "eval", ignore_errors=True)  # what a failed attempt left must not be read as this one's
-    folder.mkdir(parents=True, exist_ok=True)
     # the record's own lerobot-eval flags (env, seeds, episodes), only the output elsewhere
     flags = [f for f in record["commands"]["eval"].split()[1:] if not f.startswith("--output_dir=")]
     command = ["python", str(Path(__file__).resolve()), EVAL_WITH, str(answers_file), *flags]
     command.append(f"--output_dir={folder / 'eval'}")
-    start = time.monotonic()
-    run_logged(command, folder / "eval.log", threads=1)
-    seconds = round(time.monotonic() - start, 1)
-    per_task = successes_per_task(json.loads((folder / "eval" / "eval_info.json").read_text()))
+    per_task, seconds = run_evaluation(command, folder, threads=1)
     result = cell_record(
         cell,
         per_task,
@@ -304,8 +299,7 @@ def main(argv: list[str] | None = None) -> None:
     records = {path: json.loads(path.read_text()) for path in args.records}
     todo = {p: r for p, r in records.items() if not (args.out / "cells" / f"{r['key']}.json").exists()}
     for path, record in todo.items():  # those already evaluated are reported from their records alone
-        if not (Path(record["checkpoint"]) / "config.json").is_file():
-            raise SystemExit(f"probe_frozen_answers: {path}'s checkpoint {record['checkpoint']} is not on this machine")
+        check_checkpoint_here(path, record, "probe_frozen_answers")
     failed = []
     with ThreadPoolExecutor(args.workers) as pool, tqdm(total=len(todo), desc="evaluations", unit="cell") as bar:
         jobs = {pool.submit(evaluate, p, r, args.out, args.freeze): r for p, r in todo.items()}

@@ -85,14 +85,20 @@ def extend(path: Path, record: dict, episodes: int, out: Path) -> dict:
     return extended
 
 
+def check_checkpoint_here(path: Path, record: dict, script: str, remedy: str = "") -> None:
+    """Refuse a record whose checkpoint is not on this machine (only the record landed): `remedy` comes before
+    retraining in what to do."""
+    if not (Path(record["checkpoint"]) / "config.json").is_file():
+        raise SystemExit(
+            f"{script}: {path}'s checkpoint {record['checkpoint']} is not on this machine; {remedy}train the cell "
+            "again with probe_long_tasks.py"
+        )
+
+
 def check_extendable(path: Path, record: dict, episodes: int, out: Path) -> None:
     """Refuse, before anything runs, a record whose checkpoint or data is not here, or one already extended
     by another count."""
-    if not (Path(record["checkpoint"]) / "config.json").is_file():
-        raise SystemExit(
-            f"probe_more_episodes: {path}'s checkpoint {record['checkpoint']} is not on this machine; give it with "
-            "--keep, or train the cell again with probe_long_tasks.py"
-        )
+    check_checkpoint_here(path, record, "probe_more_episodes", "give it with --keep, or ")
     if not training_data(record).is_dir():
         raise SystemExit(f"probe_more_episodes: {path}'s training data {training_data(record)} is not on this machine")
     done = extended_path(out, record["key"])

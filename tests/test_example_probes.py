@@ -641,7 +641,11 @@ def test_the_nearest_training_answer_is_the_one_whose_boxes_are_nearest_and_none
 
 def test_the_frozen_answer_of_a_task_is_its_medoid_among_the_grounded_answers_naming_its_usual_objects(monkeypatch):
     monkeypatch.syspath_prepend(str(EXAMPLES))  # it shares probe_more_episodes.py's reading of a record
-    medoid = _example("probe_frozen_answers").medoid_answers
+    probe = _example("probe_frozen_answers")
+
+    def medoid(answers):
+        return probe.medoid_answers(answers, probe.grounded_candidates(answers))
+
     answers = [
         _answer(0, "open", 0.10),
         _answer(1, "open", 0.11),  # L1 distances to the others' boxes (x twice): 0.02 + 0.04, the least

@@ -201,13 +201,20 @@ def evaluate_checkpoint(
 ) -> tuple[dict, float, list[str]]:
     """The cell's `lerobot-eval` on `checkpoint`, logged into `folder` (`eval.log`, `eval/`): each task's
     successes, the seconds it took and the command. A later `first_seed` evaluates further episodes."""
+    evaluate = eval_command(cell, budget, checkpoint, folder / "eval", device, first_seed=first_seed)
+    per_task, seconds = run_evaluation(evaluate, folder, threads)
+    return per_task, seconds, evaluate
+
+
+def run_evaluation(command: list[str], folder: Path, threads: int) -> tuple[dict, float]:
+    """Run an evaluation command whose `--output_dir` is `folder / "eval"`, logged into `folder / "eval.log"`:
+    each task's successes and the seconds it took. Probes that wrap `lerobot-eval` run their command here too."""
     shutil.rmtree(folder / "eval", ignore_errors=True)  # what a failed attempt left must not be read as this one's
     folder.mkdir(parents=True, exist_ok=True)
-    evaluate = eval_command(cell, budget, checkpoint, folder / "eval", device, first_seed=first_seed)
     start = time.monotonic()
-    run_logged(evaluate, folder / "eval.log", threads)
+    run_logged(command, folder / "eval.log", threads)
     seconds = round(time.monotonic() - start, 1)
-    return successes_per_task(json.loads((folder / "eval" / "eval_info.json").read_text())), seconds, evaluate
+    return successes_per_task(json.loads((folder / "eval" / "eval_info.json").read_text())), seconds
 
 
 def run_cell(
