@@ -253,3 +253,37 @@ def test_env_config_maps_features():
         "pixels/right": "observation.images.right",
     }
     assert config.features["pixels/right"].shape == (64, 64, 3)
+
+
+def test_lerobot_eval_holds_only_the_running_task_s_simulators(monkeypatch):
+    # lerobot-eval makes every task's vector env first, then runs and closes them one by one: each task's
+    # sub-envs (a MuJoCo model and renderer each, ~300 MB at 128 px) must exist only while that task runs.
+    live = []
+    build, close = FrankaKitchenEnv.__init__, FrankaKitchenEnv.close
+
+    def counted_build(self, *args, **kwargs):
+        build(self, *args, **kwargs)
+        live.append(self)
+
+    def counted_close(self):
+        close(self)
+        live.remove(self)
+
+    monkeypatch.setattr(FrankaKitchenEnv, "__init__", counted_build)
+    monkeypatch.setattr(FrankaKitchenEnv, "close", counted_close)
+    config = KitchenEnvConfig(task="slide_cabinet,microwave", split_tasks=True, camera_views="left", image_size=32)
+    envs = config.create_envs(n_envs=2)
+    slide, microwave = envs["slide_cabinet"][0], envs["microwave"][0]
+    assert slide.num_envs == 2 and not live, "sizing the batches must build nothing"
+    assert not hasattr(microwave, "_ensure") and not live, "lerobot-eval's prefetch probe must build nothing"
+    slide.reset(seed=[0, 1])
+    assert [env.task for env in live] == ["slide_cabinet"] * 2
+    slide.close()
+    assert not live
+    microwave.reset(seed=[0, 1])
+    assert [env.task for env in live] == ["microwave"] * 2
+    assert slide.call("task") == ("slide_cabinet",) * 2, "a closed task is built again when used again"
+    assert len(live) == 4
+    for vector in (slide, microwave):
+        vector.close()
+    assert not live

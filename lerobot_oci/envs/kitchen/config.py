@@ -17,6 +17,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from lerobot_oci.envs.kitchen.cameras import resolve_camera_views
 from lerobot_oci.envs.kitchen.constants import ARM_JOINTS, KITCHEN_FPS, START_NOISE
 from lerobot_oci.envs.kitchen.tasks import resolve_tasks
+from lerobot_oci.envs.lazy_vector_env import LazyVectorEnv
 from lerobot_oci.flags import FlagError, checked
 
 
@@ -71,13 +72,15 @@ class KitchenEnvConfig(EnvConfig):
             "start_noise": self.start_noise,
         }
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, LazyVectorEnv]]:
         """One vector env for the configured task (or for `all`, each sub-env drawing its task per episode), or
         with `split_tasks` one per task, keyed by the task's name as LeRobot's multi-task suites are.
 
-        Sub-envs freeze once their episode ends (LeRobot's `FreezeAfterEpisodeEnd`), as LeRobot's own
-        benchmarks do: `lerobot-eval` steps a batch until its slowest episode ends, and a frozen sub-env neither
-        simulates nor starts an autoreset episode that would ask the MLLM again for nothing."""
+        Each is built on first use (`LazyVectorEnv`), so `lerobot-eval`, which runs the tasks one after another,
+        holds one task's simulators at a time. Sub-envs freeze once their episode ends (LeRobot's
+        `FreezeAfterEpisodeEnd`), as LeRobot's own benchmarks do: `lerobot-eval` steps a batch until its slowest
+        episode ends, and a frozen sub-env neither simulates nor starts an autoreset episode that would ask the
+        MLLM again for nothing."""
         if self.split_tasks:
             names = [task.name for task in resolve_tasks(self.task)]
             return {
@@ -86,12 +89,16 @@ class KitchenEnvConfig(EnvConfig):
         return {self.type: {0: self._vector_env(self.gym_kwargs, n_envs, use_async_envs)}}
 
     @staticmethod
-    def _vector_env(kwargs: dict, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
-        from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+    def _vector_env(kwargs: dict, n_envs: int, use_async_envs: bool) -> LazyVectorEnv:
+        return LazyVectorEnv(partial(_build_vector_env, kwargs, n_envs, use_async_envs), n_envs)
 
-        make_one = freeze_after_episode_end(partial(FrankaKitchenEnv, **kwargs))
-        if use_async_envs and n_envs > 1:
-            return gym.vector.AsyncVectorEnv(
-                [make_one] * n_envs, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-            )
-        return gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+def _build_vector_env(kwargs: dict, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
+    from lerobot_oci.envs.kitchen.env import FrankaKitchenEnv
+
+    make_one = freeze_after_episode_end(partial(FrankaKitchenEnv, **kwargs))
+    if use_async_envs and n_envs > 1:
+        return gym.vector.AsyncVectorEnv(
+            [make_one] * n_envs, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+        )
+    return gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
