@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 
 from lerobot_oci.envs.kitchen.cameras import CameraView
+from lerobot_oci.envs.kitchen.offscreen import OffscreenCamera
 
 BOX_DECIMALS = 3
 
@@ -51,9 +52,7 @@ class SceneCamera:
     def __init__(self, model: mujoco.MjModel, view: CameraView, width: int, height: int):
         self.view = view
         self.width, self.height = width, height
-        self.renderer = mujoco.Renderer(model, height=height, width=width)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self.offscreen = OffscreenCamera(model, width=width, height=height)
         self.camera = mjv_camera(view)
         self.fovy = float(model.vis.global_.fovy)
 
@@ -63,18 +62,11 @@ class SceneCamera:
         self.camera = mjv_camera(view)
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
-        self.renderer.update_scene(data, camera=self.camera)
-        return self.renderer.render().copy()
+        return self.offscreen.render(data, self.camera)
 
     def segmentation(self, data: mujoco.MjData) -> np.ndarray:
         """Geom id of every pixel (-1 for background), occlusion-aware."""
-        self.renderer.enable_segmentation_rendering()
-        try:
-            self.renderer.update_scene(data, camera=self.camera)
-            seg = self.renderer.render().copy()
-        finally:
-            self.renderer.disable_segmentation_rendering()
-        return np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+        return self.offscreen.segmentation(data, self.camera)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """World points (N, 3) → normalised image coordinates (N, 2), x right and y down, in [0, 1] if visible."""
@@ -116,4 +108,4 @@ class SceneCamera:
         return np.round(np.array([*box, (rows.max() + 1) / self.height]), BOX_DECIMALS)
 
     def close(self) -> None:
-        self.renderer.close()
+        self.offscreen.close()
