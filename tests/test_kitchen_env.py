@@ -257,7 +257,7 @@ def test_env_config_maps_features():
 
 def test_lerobot_eval_holds_only_the_running_task_s_simulators(monkeypatch):
     # lerobot-eval makes every task's vector env first, then runs and closes them one by one: each task's
-    # sub-envs (a MuJoCo model and renderer each, ~300 MB at 128 px) must exist only while that task runs.
+    # sub-envs (a MuJoCo model and scenes each, ~150 MB at 128 px) must exist only while that task runs.
     live = []
     build, close = FrankaKitchenEnv.__init__, FrankaKitchenEnv.close
 

@@ -1,9 +1,10 @@
 """`LazyVectorEnv`: a vector env built on first use, so that `lerobot-eval` holds one task's simulators at a time.
 
 `lerobot-eval` makes every task's vector env before it evaluates the first (`make_env`), then runs and closes them
-one after another. A Kitchen sub-env holds its own MuJoCo model and renderer (about 300 MB), so five tasks at a
-batch of 10 held 50 of them at once. LeRobot's own multi-task suites defer the same way (`_LazyAsyncVectorEnv`),
-but that class builds only asynchronous envs, with next-step autoreset; this one builds whatever it is given.
+one after another. A Kitchen sub-env holds its own MuJoCo model and scenes (about 150 MB; the GL context they draw
+through is shared, see `kitchen/offscreen.py`), so five tasks at a batch of 10 held 50 of them at once. LeRobot's
+own multi-task suites defer the same way (`_LazyAsyncVectorEnv`), but that class builds only asynchronous envs,
+with next-step autoreset; this one builds whatever it is given.
 """
 
 from __future__ import annotations
