@@ -108,6 +108,17 @@ def test_another_thread_gets_its_own_context(two_kitchens, before):
         rendered["env"].close()
 
 
+def test_a_forked_child_makes_its_own_context(two_kitchens, before, monkeypatch):
+    two_kitchens[0].render_views()
+    monkeypatch.setattr(offscreen.os, "getpid", lambda: -1)  # what a forked child's envs see: another process id
+    child = FrankaKitchenEnv(task="microwave", image_size=SIZE, layout_noise=0.05)
+    try:
+        child.reset(seed=1)
+        assert new_contexts(before) == 2, "the parent's GL context is not current in the child"
+    finally:
+        child.close()
+
+
 def test_another_image_size_or_model_gets_its_own_context(two_kitchens, before):
     two_kitchens[0].render_views()
     larger = FrankaKitchenEnv(task="microwave", image_size=SIZE + 16)

@@ -1,4 +1,4 @@
-"""Offscreen rendering with one GL context per thread and kitchen model, shared by every camera of every env.
+"""Offscreen rendering with one GL context per process, thread and kitchen model, shared by every camera of every env.
 
 `mujoco.Renderer` makes a GL context and uploads the model's textures and meshes into it for each renderer: about
 220 MB per camera on a CPU (EGL on llvmpipe), so a batch of 10 sub-envs held ten copies of the same kitchen. The
@@ -12,6 +12,7 @@ from __future__ import annotations
 import atexit
 import hashlib
 import logging
+import os
 import threading
 
 import mujoco
@@ -51,7 +52,7 @@ class _Context:
         self.mjr.free()
 
 
-_contexts: dict[tuple[int, str], _Context] = {}
+_contexts: dict[tuple[int, int, str], _Context] = {}
 _lock = threading.Lock()
 _freed_at_exit = False
 
@@ -71,7 +72,7 @@ def _free_all() -> None:
             try:
                 context.free()
             except Exception as error:  # the process is ending and its memory goes with it: nothing to restate
-                logger.debug("GL context of thread %s not freed at exit: %s", key[0], error)
+                logger.debug("GL context of thread %s not freed at exit: %s", key[1], error)
         _contexts.clear()
 
 
@@ -91,8 +92,9 @@ class OffscreenCamera:
         self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self.option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, width, height)
-        # A GL context is current in one thread only, so contexts are shared within a thread, never across threads.
-        self._key: tuple[int, str] | None = (threading.get_ident(), asset_fingerprint(model))
+        # A GL context is current in one thread only, and a forked child (gymnasium's AsyncVectorEnv) inherits the
+        # parent's table but not its GL state: contexts are shared within a process's thread, never beyond it.
+        self._key: tuple[int, int, str] | None = (os.getpid(), threading.get_ident(), asset_fingerprint(model))
         with _lock:
             if self._key not in _contexts:
                 _contexts[self._key] = _Context(model, width, height)
