@@ -146,3 +146,8 @@ def test_the_fingerprint_follows_the_assets_not_the_layout_or_the_lights():
     other = textured_box()
     other.vis.global_.offwidth = SIZE * 2
     assert offscreen.asset_fingerprint(other) != original, "another offscreen buffer"
+
+
+def test_an_image_larger_than_the_offscreen_buffer_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"image width 96 exceeds the model's offscreen buffer \(48\)"):
+        offscreen.OffscreenCamera(textured_box(), width=2 * SIZE, height=SIZE)
