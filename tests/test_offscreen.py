@@ -110,7 +110,7 @@ def test_another_thread_gets_its_own_context(two_kitchens, before):
 
 def test_a_forked_child_makes_its_own_context(two_kitchens, before, monkeypatch):
     two_kitchens[0].render_views()
-    monkeypatch.setattr(offscreen.os, "getpid", lambda: -1)  # what a forked child's envs see: another process id
+    monkeypatch.setattr(offscreen.os, "getpid", lambda: -1)  # what envs in a forked child see: another process id
     child = FrankaKitchenEnv(task="microwave", image_size=SIZE, layout_noise=0.05)
     try:
         child.reset(seed=1)

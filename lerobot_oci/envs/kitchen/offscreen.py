@@ -92,8 +92,8 @@ class OffscreenCamera:
         self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self.option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, width, height)
-        # A GL context is current in one thread only, and a forked child (gymnasium's AsyncVectorEnv) inherits the
-        # parent's table but not its GL state: contexts are shared within a process's thread, never beyond it.
+        # A GL context is current in one thread only, and a forked child (an AsyncVectorEnv started with "fork")
+        # inherits the parent's table but not its GL state: contexts are shared within a process's thread only.
         self._key: tuple[int, int, str] | None = (os.getpid(), threading.get_ident(), asset_fingerprint(model))
         with _lock:
             if self._key not in _contexts:
