@@ -102,14 +102,22 @@ class OffscreenCamera:
 
     def render(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:
         """The scene of `data` from `camera`, (height, width, 3) uint8, top row first."""
-        return self._draw(data, camera)
+        if self._key is None:
+            raise RuntimeError("this camera was closed")
+        context = _contexts[self._key]
+        context.gl.make_current()
+        mujoco.mjv_updateScene(self.model, data, self.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        mujoco.mjr_render(self._rect, self.scene, context.mjr)
+        pixels = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(pixels, None, self._rect, context.mjr)
+        return np.flipud(pixels).copy()  # GL's first row is the bottom one
 
     def segmentation(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:
         """Geom id of every pixel, -1 where no geom is (background, or another kind of object), occlusion-aware."""
         flags = self.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
         try:
-            pixels = self._draw(data, camera).astype(np.int64)
+            pixels = self.render(data, camera).astype(np.int64)
         finally:
             flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
         # Each drawn geom's colour encodes its scene index + 1 (mujoco.Renderer's decoding); 0 is the background.
@@ -132,14 +140,3 @@ class OffscreenCamera:
             if context.users == 0:
                 context.free()
                 del _contexts[key]
-
-    def _draw(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:
-        if self._key is None:
-            raise RuntimeError("this camera was closed")
-        context = _contexts[self._key]
-        context.gl.make_current()
-        mujoco.mjv_updateScene(self.model, data, self.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL, self.scene)
-        mujoco.mjr_render(self._rect, self.scene, context.mjr)
-        pixels = np.empty((self.height, self.width, 3), dtype=np.uint8)
-        mujoco.mjr_readPixels(pixels, None, self._rect, context.mjr)
-        return np.flipud(pixels).copy()  # GL's first row is the bottom one
