@@ -81,6 +81,11 @@ class OCIConfig(PreTrainedConfig):
         use_feature_reuse: inject the MLLM embedding through the Feature Reuse Mechanism. Off, the policy
             has no MLLM embedding path at all.
         mllm_embedding_dim: width D of the MLLM embedding (used only with feature reuse; None: the backend's).
+        feature_reuse_dropout: beyond the paper: in training, leave out each sample's feature-reuse feature
+            (zeros) with this probability, so the readout of image, text and state must also act without the
+            MLLM embedding and the embedding adds to it instead of standing in for it (0 = the paper's; the
+            notes, "At 10 demonstrations the OCI policy still leans on the embedding"). Evaluation always
+            reads it.
         augment_instruction: rewrite the task with the MLLM backend; off gives the paper's plain baseline.
         use_absolute_position / use_relative_position: keep the boxes / the direction sentences in the
             augmented text (the paper's ablations).
@@ -136,6 +141,7 @@ class OCIConfig(PreTrainedConfig):
 
     use_feature_reuse: bool | None = None
     mllm_embedding_dim: int | None = None
+    feature_reuse_dropout: float = 0.0
     augment_instruction: bool | None = None
     use_absolute_position: bool = True
     use_relative_position: bool = True
@@ -187,6 +193,16 @@ class OCIConfig(PreTrainedConfig):
         if self.finetune_last_stage and not self.freeze_image_encoder:
             raise ValueError("finetune_last_stage=true only applies to a frozen trunk (freeze_image_encoder=true)")
         self._resolve_method_settings()
+        if not 0 <= self.feature_reuse_dropout < 1:
+            raise FlagError(
+                "policy.feature_reuse_dropout", f"is {self.feature_reuse_dropout}; give a probability in [0, 1)"
+            )
+        if self.feature_reuse_dropout and not self.use_feature_reuse:
+            raise FlagError(
+                "policy.feature_reuse_dropout",
+                "drops the feature-reuse feature, but this policy has no feature reuse; drop the flag, or use an "
+                "MLLM backend with an embedding (e.g. tiny)",
+            )
         if self.box_tokens and not self.augment_instruction:
             raise FlagError(
                 "policy.box_tokens",

@@ -317,7 +317,12 @@ class OCIPolicy(PreTrainedPolicy):
         if self.feature_reuse is not None:
             embedding = batch[OBS_MLLM_EMBEDDING].to(tokens.dtype)
             embedding = embedding.unsqueeze(1) if embedding.ndim == 2 else embedding
-            features.append(self.feature_reuse(embedding, tokens, valid).mean(1, keepdim=True))
+            reused = self.feature_reuse(embedding, tokens, valid).mean(1, keepdim=True)
+            if self.training and self.config.feature_reuse_dropout:
+                # Whole rows left out, not rescaled: at evaluation the head sees the feature as trained with it.
+                kept = torch.rand(b, 1, 1, device=reused.device) >= self.config.feature_reuse_dropout
+                reused = reused * kept
+            features.append(reused)
         if state_token is not None:
             features.append(state_token)
         actions = self.head(torch.cat(features, dim=1).flatten(1))

@@ -1,6 +1,6 @@
 """The benchmark's policy switches: camera choice, no language (R3M-style), the trunk's feature cache,
-last-stage fine-tuning, DrQ random shift, ACT's temporal ensembling, the leaner MSC merges and the
-approach-weighted loss."""
+last-stage fine-tuning, DrQ random shift, ACT's temporal ensembling, the leaner MSC merges, the
+approach-weighted loss and feature-reuse dropout."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from lerobot_oci.augmentation import random_shift
 from lerobot_oci.benchmark.sensitivity import APPROACH_STEPS
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
 from lerobot_oci.envs.kitchen.constants import KITCHEN_FPS
+from lerobot_oci.flags import FlagError
 
 STATS = {
     "observation.state": {"mean": torch.zeros(9), "std": torch.ones(9)},
@@ -149,3 +150,42 @@ def test_the_default_approach_is_the_benchmarks_first_steps_of_a_kitchen_episode
     """The loss weighs the frames that the box sensitivity calls the approach: frame i is at i / fps seconds."""
     frames = [i for i in range(100) if i / KITCHEN_FPS < OCIConfig.approach_seconds]
     assert frames == list(range(APPROACH_STEPS))
+
+
+def test_feature_reuse_dropout_leaves_out_whole_rows_in_training_only(tiny_t5):
+    """In training each row either keeps its feature-reuse feature, and predicts as at evaluation, or loses it, and
+    then predicts the same whatever its embedding; about `feature_reuse_dropout` of the rows lose it. Evaluation
+    reads every row's, as the paper's policy does."""
+    policy, _ = _policy(tiny_t5, feature_reuse_dropout=0.3, **TINY_MLLM)
+    _, plain = _policy(tiny_t5)  # the same tokens without an MLLM call: the test hands over the embeddings
+    batch = plain(raw_batch(batch_size=200))
+    first, second = (torch.randn(200, TINY_MLLM_WIDTH, generator=torch.Generator().manual_seed(s)) for s in (1, 2))
+    with torch.no_grad():
+        policy.eval()
+        evaluated = policy._predict({**batch, OBS_MLLM_EMBEDDING: first})
+        other = policy._predict({**batch, OBS_MLLM_EMBEDDING: second})
+        policy.train()  # the tiny config has no other dropout: the rows differ only by the left-out feature
+        trained = []
+        for embedding in (first, second):
+            torch.manual_seed(0)  # the same rows left out for both embeddings
+            trained.append(policy._predict({**batch, OBS_MLLM_EMBEDDING: embedding}))
+    assert not torch.equal(evaluated, other), "at evaluation every row reads its embedding"
+    kept = (trained[0] == evaluated).flatten(1).all(1)
+    dropped = (trained[0] == trained[1]).flatten(1).all(1)
+    assert torch.equal(kept, ~dropped), "each row keeps the feature (as evaluated) or predicts without it"
+    assert 0.2 < dropped.float().mean() < 0.4
+    paper, _ = _policy(tiny_t5, **TINY_MLLM)
+    paper.load_state_dict(policy.state_dict())
+    torch.testing.assert_close(paper.predict_action_chunk({**batch, OBS_MLLM_EMBEDDING: first}), evaluated)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "reason"),
+    [
+        ({"feature_reuse_dropout": 1.0, **TINY_MLLM}, r"is 1.0; give a probability in \[0, 1\)"),
+        ({"feature_reuse_dropout": 0.3}, "this policy has no feature reuse"),
+    ],
+)
+def test_feature_reuse_dropout_refuses_a_setting_it_cannot_apply(tiny_t5, overrides, reason):
+    with pytest.raises(FlagError, match=reason):
+        OCIConfig(**{**tiny_config_kwargs(tiny_t5), **overrides})

@@ -163,6 +163,7 @@ BUDGETS = {
             "oci_box_tokens",
             "oci_lean",
             "oci_approach",
+            "oci_fr_dropout",
         ),
         backends=("tiny", "sim"),
         steps=20000,

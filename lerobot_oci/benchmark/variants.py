@@ -110,6 +110,15 @@ VARIANTS: dict[str, Variant] = {
             **_OCI,
         ),
         Variant(
+            "oci_fr_dropout",
+            "OCI + feature-reuse dropout",
+            "beyond",
+            ("--policy.feature_reuse_dropout=0.3",),
+            notes="each training sample's feature-reuse feature left out with probability 0.3: the embedding adds to "
+            "the readout of image, text and state instead of standing in for it",
+            **_OCI,
+        ),
+        Variant(
             "oci_last_stage",
             "OCI + fine-tuned last trunk stage",
             "beyond",
