@@ -83,9 +83,9 @@ class OCIConfig(PreTrainedConfig):
         mllm_embedding_dim: width D of the MLLM embedding (used only with feature reuse; None: the backend's).
         feature_reuse_dropout: beyond the paper: in training, leave out each sample's feature-reuse feature
             (zeros) with this probability, so the readout of image, text and state must also act without the
-            MLLM embedding and the embedding adds to it instead of standing in for it (0 = the paper's; the
-            notes, "At 10 demonstrations the OCI policy still leans on the embedding"). Evaluation always
-            reads it.
+            MLLM embedding, which should then add to it rather than stand in for it (0 = the paper's).
+            Evaluation always reads it. At 0.3 in moved/10 it cost OCI 5.5 points over six seeds (the
+            standard budget's notes, "Feature-reuse dropout").
         augment_instruction: rewrite the task with the MLLM backend; off gives the paper's plain baseline.
         use_absolute_position / use_relative_position: keep the boxes / the direction sentences in the
             augmented text (the paper's ablations).

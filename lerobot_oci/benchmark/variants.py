@@ -114,8 +114,8 @@ VARIANTS: dict[str, Variant] = {
             "OCI + feature-reuse dropout",
             "beyond",
             ("--policy.feature_reuse_dropout=0.3",),
-            notes="each training sample's feature-reuse feature left out with probability 0.3: the embedding adds to "
-            "the readout of image, text and state instead of standing in for it",
+            notes="each training sample's feature-reuse feature left out with probability 0.3, so the readout of "
+            "image, text and state must act alone too; in moved/10 5.5 points under OCI over six seeds",
             **_OCI,
         ),
         Variant(
