@@ -23,21 +23,17 @@ from pathlib import Path
 from probe_more_episodes import check_checkpoint_here
 
 import lerobot_oci
+from lerobot_oci.benchmark.cells import command_flag
 from lerobot_oci.benchmark.performance import peak_eval_memory
 
 REPLACED = ("--output_dir=", "--eval.n_episodes=", "--env.episode_length=")
 """What of the record's evaluation command this replaces: where it writes, how many episodes, how long."""
 
 
-def flag_value(command: list[str], name: str) -> str:
-    """The value `command` gives the `--name=value` flag `name`."""
-    return next(f.split("=", 1)[1] for f in command if f.startswith(f"{name}="))
-
-
 def short_eval_command(record: dict, episode_length: int, output: Path) -> list[str]:
     """The record's `lerobot-eval` command with one batch per task of `episode_length`-step episodes."""
     flags = record["commands"]["eval"].split()
-    batch = int(flag_value(flags, "--eval.batch_size"))
+    batch = int(command_flag(record, "eval", "--eval.batch_size"))
     kept = [f for f in flags if not f.startswith(REPLACED)]
     return [*kept, f"--eval.n_episodes={batch}", f"--env.episode_length={episode_length}", f"--output_dir={output}"]
 
@@ -52,7 +48,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         command = short_eval_command(record, args.episode_length, Path(folder) / "eval")
         figures = peak_eval_memory(command, Path(sys.executable).parent, Path(folder) / "eval.log")
-    tasks, batch = flag_value(command, "--env.task"), flag_value(command, "--eval.batch_size")
+    tasks, batch = command_flag(record, "eval", "--env.task"), command_flag(record, "eval", "--eval.batch_size")
     print(f"code: {lerobot_oci.__file__}")
     print(
         f"lerobot-eval of {record['key']}, tasks {tasks}, a batch of {batch} envs each, {args.episode_length}-step "

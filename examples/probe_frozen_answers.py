@@ -33,7 +33,6 @@ import argparse
 import json
 import logging
 import os
-import re
 import statistics
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -45,7 +44,7 @@ from pair_records import p_relation
 from probe_more_episodes import check_checkpoint_here, training_data
 from tqdm import tqdm
 
-from lerobot_oci.benchmark.cells import Cell, cell_record, write_result
+from lerobot_oci.benchmark.cells import Cell, cell_record, command_flag, write_result
 from lerobot_oci.benchmark.paired import seed_t_test
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.runner import CellFailed, run_evaluation
@@ -64,10 +63,10 @@ EVAL_WITH = "--eval-with"
 
 def training_episodes(record: dict) -> list[int]:
     """The recording's episodes the cell trained on, from its `lerobot-train` command."""
-    found = re.search(r"--dataset\.episodes=\[([\d,]*)\]", record["commands"]["train"])
-    if found is None:
+    episodes = command_flag(record, "train", "--dataset.episodes")  # "[0,1,...]"
+    if episodes is None:
         raise SystemExit(f"probe_frozen_answers: {record['key']}'s training command names no --dataset.episodes")
-    return [int(i) for i in found.group(1).split(",") if i]
+    return [int(i) for i in episodes.strip("[]").split(",") if i]
 
 
 def answer_vector(answer: dict) -> np.ndarray:

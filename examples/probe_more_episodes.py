@@ -26,7 +26,6 @@ import argparse
 import json
 import logging
 import os
-import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -34,7 +33,7 @@ from pathlib import Path
 from report_probes import record_budget, report
 from tqdm import tqdm
 
-from lerobot_oci.benchmark.cells import Cell, cell_record, write_result
+from lerobot_oci.benchmark.cells import Cell, cell_record, command_flag, write_result
 from lerobot_oci.benchmark.provenance import provenance
 from lerobot_oci.benchmark.runner import CellFailed, check_held_out, evaluate_checkpoint
 
@@ -50,8 +49,10 @@ def episodes_per_task(path: Path, record: dict) -> int:
 
 def training_data(record: dict) -> Path:
     """The dataset the cell trained on, from its `lerobot-train` command: its recording names the seeds to avoid."""
-    found = re.search(r"--dataset\.root=(\S+)", record["commands"]["train"])
-    return Path(found.group(1))
+    root = command_flag(record, "train", "--dataset.root")
+    if root is None:
+        raise SystemExit(f"probe_more_episodes: {record['key']}'s training command names no --dataset.root")
+    return Path(root)
 
 
 def extended_path(out: Path, key: str) -> Path:

@@ -137,6 +137,24 @@ def test_a_variants_train_command_gives_the_policy_its_name_says(variant, backen
     assert (*settings, policy.use_absolute_position, policy.use_relative_position) == expected
 
 
+def test_a_records_flags_read_back_as_the_cell_commands_wrote_them():
+    """What probes read of a finished cell (its data, episodes, batch) is what its commands were given."""
+    from lerobot_oci.benchmark.cells import command_flag, eval_command, train_command
+
+    cell, budget = Cell("oci", "tiny", "moved", "left", 2, 0), BUDGETS["standard"]
+    train = train_command(cell, budget, Path("/data/kitchen"), Path("/out"), "cpu", 10, 500)
+    evaluate = eval_command(cell, budget, Path("/ckpt"), Path("/eval"), "cpu", first_seed=123)
+    record = {"commands": {"train": " ".join(train), "eval": " ".join(evaluate)}}
+    assert command_flag(record, "train", "--dataset.root") == "/data/kitchen"
+    # the first 2 demonstrations of each of the 5 tasks, recorded round-robin: episodes 0-9
+    assert len(budget.tasks) == 5 and command_flag(record, "train", "--dataset.episodes") == "[0,1,2,3,4,5,6,7,8,9]"
+    assert command_flag(record, "eval", "--eval.batch_size") == str(min(budget.eval_batch_size, budget.eval_episodes))
+    assert command_flag(record, "eval", "--env.task") == ",".join(budget.tasks)
+    assert command_flag(record, "eval", "--seed") == "123"
+    # a name is matched whole: `--policy` is the start of several flags but not a flag of its own
+    assert command_flag(record, "eval", "--policy") is None
+
+
 def test_every_standard_cell_predicts_ensembled_ten_step_chunks():
     """The standard recipe (the standard budget's notes, "The long tasks on their own"): every row, baseline and
     ablations alike."""

@@ -103,6 +103,18 @@ def eval_command(
     ]
 
 
+def command_flag(record: dict, stage: str, name: str) -> str | None:
+    """The value a cell record's `stage` command ("train" or "eval") gave the flag `name` (`--dataset.root`), or
+    None if it gave none: probes read a finished cell's data, episodes and settings back from its record.
+
+    A record keeps each command as its words joined by spaces (`run_cell`); no value the commands above write
+    holds a space."""
+    prefix = f"{name}="
+    return next(
+        (word.removeprefix(prefix) for word in record["commands"][stage].split() if word.startswith(prefix)), None
+    )
+
+
 def successes_per_task(eval_info: dict) -> dict[str, list[bool]]:
     """Each task's per-episode successes from `lerobot-eval`'s `eval_info.json` (split_tasks layout)."""
     per_task = {
