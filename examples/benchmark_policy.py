@@ -2,11 +2,13 @@
 and the Kitchen env's render and physics step beside it.
 
     .venv/bin/python examples/benchmark_policy.py [--amp] [--no-feature-reuse] [--msc-to-head-width] [--views 1]
+        [--instructions 64]
 
 Defaults are a benchmark cell's: one 128 px view, 9-d state and action, batch 64, feature reuse on the `tiny`
 MLLM's embedding (8 tokens of width 192; random values stand in for it, which is all the policy sees), the
-five tasks' augmented instructions, the frozen trunk's features cached (warm, as after the first epoch) and
-the config's optimizer preset. `--amp` runs the step under bf16 autocast, as `lerobot-train
+five tasks' augmented instructions (as in the fixed layout; `--instructions 64` gives every frame its own, as
+episodes of the moved layout differ in their boxes), the frozen trunk's features cached (warm, as after the
+first epoch) and the config's optimizer preset. `--amp` runs the step under bf16 autocast, as `lerobot-train
 --policy.use_amp=true` does on a CPU; `--msc-to-head-width` times the leaner network of that switch
 (`--policy.msc_to_head_width=true`). The MLLM itself is not part of these figures.
 
@@ -45,11 +47,17 @@ OBJECT_BOXES = {
 ROBOT_BOX = (0.445, 0.406, 0.734, 0.996)
 
 
-def _instructions() -> list[str]:
-    return [
-        AugmentedInstruction.from_boxes(task.instruction, {task.object_name: OBJECT_BOXES[name]}, ROBOT_BOX).to_text()
-        for name, task in TASKS.items()
-    ]
+def _instructions(n: int) -> list[str]:
+    """n distinct augmented instructions, round-robin over the five tasks: the first five at the boxes above (the
+    fixed layout, where a task's boxes are the same in every episode), the rest with the task object's box moved
+    by whole pixels of a 128 px frame, as episodes of the moved layout differ."""
+    texts = []
+    for i in range(n):
+        name, task = list(TASKS.items())[i % len(TASKS)]
+        shift = (i // len(TASKS)) / 128
+        box = tuple(min(1.0, c + shift) for c in OBJECT_BOXES[name])
+        texts.append(AugmentedInstruction.from_boxes(task.instruction, {task.object_name: box}, ROBOT_BOX).to_text())
+    return texts
 
 
 def _config(args: argparse.Namespace) -> OCIConfig:
@@ -67,9 +75,9 @@ def _config(args: argparse.Namespace) -> OCIConfig:
     )
 
 
-def _batch(config: OCIConfig, preprocessor, n: int, image_size: int, seed: int) -> dict:
+def _batch(config: OCIConfig, preprocessor, n: int, image_size: int, seed: int, instructions: int) -> dict:
     g = torch.Generator().manual_seed(seed)
-    tasks = _instructions()
+    tasks = _instructions(instructions)
     raw = {key: torch.rand(n, 3, image_size, image_size, generator=g) for key in config.image_features}
     raw["observation.state"] = torch.randn(n, 9, generator=g)
     raw["action"] = torch.randn(n, 9, generator=g)
@@ -149,6 +157,13 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64, help="training batch")
     parser.add_argument("--eval-batch", type=int, default=10, help="envs per lerobot-eval batch")
     parser.add_argument("--steps", type=int, default=20, help="timed training steps")
+    parser.add_argument(
+        "--instructions",
+        type=int,
+        default=5,
+        help="distinct instructions in the training batch: 5 as in the fixed layout (the default), up to the batch "
+        "for the moved layout, where each episode's boxes differ",
+    )
     parser.add_argument("--no-feature-reuse", dest="feature_reuse", action="store_false")
     parser.add_argument("--amp", action="store_true", help="bf16 autocast (lerobot's --policy.use_amp=true)")
     parser.add_argument("--msc-to-head-width", action="store_true", help="the leaner MSC merges (its switch)")
@@ -160,9 +175,13 @@ def main() -> None:
     plain = replace(config, augment_instruction=False, mllm=MLLMConfig(backend="none"), use_feature_reuse=False)
     preprocessor, _ = make_oci_pre_post_processors(plain)
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    train = training_step(policy, _batch(config, preprocessor, args.batch, args.image_size, 0), args.steps, args.amp)
-    act_one = select_action_ms(policy, _batch(config, preprocessor, 1, args.image_size, 1), 50, args.amp)
-    act_many = select_action_ms(policy, _batch(config, preprocessor, args.eval_batch, args.image_size, 2), 20, args.amp)
+    batch = _batch(config, preprocessor, args.batch, args.image_size, 0, args.instructions)
+    train = training_step(policy, batch, args.steps, args.amp)
+    act_one = select_action_ms(policy, _batch(config, preprocessor, 1, args.image_size, 1, 1), 50, args.amp)
+    eval_batch = _batch(
+        config, preprocessor, args.eval_batch, args.image_size, 2, min(args.instructions, args.eval_batch)
+    )
+    act_many = select_action_ms(policy, eval_batch, 20, args.amp)
     env = kitchen_env_ms(args.image_size, 30)
 
     print(f"code: {lerobot_oci.__file__}")
@@ -172,7 +191,8 @@ def main() -> None:
         f"{args.msc_to_head_width}, {trainable / 1e6:.2f} M trainable"
     )
     print(
-        f"training step (batch {args.batch}, warm trunk cache): {train['step']:.1f} ms = forward "
+        f"training step (batch {args.batch}, {args.instructions} distinct instructions, warm trunk cache): "
+        f"{train['step']:.1f} ms = forward "
         f"{train['forward']:.1f} + backward {train['backward']:.1f} + optimizer {train['optimizer']:.1f} "
         f"({args.batch / train['step'] * 1000:.0f} samples/s)"
     )

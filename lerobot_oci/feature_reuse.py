@@ -23,10 +23,13 @@ standard budget it loses the burner in every seed; the README's "Measured figure
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from lerobot_oci.memory import Memory, aligned
 
 
 class LayerNormMLP(nn.Module):
@@ -52,11 +55,14 @@ class TokenDownsampler(nn.Module):
         self.merge = nn.Sequential(nn.Linear(rate * dim, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, masked_tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, N, D) tokens already zeroed where invalid, (B, N) bool, N a multiple of the rate ->
-        (B, N/r, out_dim) and which merged tokens hold any valid one."""
-        b, n, d = masked_tokens.shape
-        merged = self.merge(masked_tokens.reshape(b, n // self.rate, self.rate * d))
-        return merged, valid.reshape(b, -1, self.rate).any(-1)
+        """(R, N, D) tokens already zeroed where invalid, (R, N) bool -> (R, ceil(N / r), out_dim) and which merged
+        tokens hold any valid one; a last, partial run is filled with invalid zeros."""
+        pad = (-masked_tokens.shape[1]) % self.rate
+        if pad:  # F.pad copies even when it adds nothing
+            masked_tokens, valid = F.pad(masked_tokens, (0, 0, 0, pad)), F.pad(valid, (0, pad), value=False)
+        r, n, d = masked_tokens.shape
+        merged = self.merge(masked_tokens.reshape(r, n // self.rate, self.rate * d))
+        return merged, valid.reshape(r, -1, self.rate).any(-1)
 
 
 class MultiScaleCrossAttention(nn.Module):
@@ -104,20 +110,23 @@ class MultiScaleCrossAttention(nn.Module):
         self.out_proj = nn.Linear(dim, dim)
         self.dropout = dropout
 
-    def forward(self, query: Tensor, memory: Tensor, memory_valid: Tensor) -> Tensor:
-        """query (B, Nq, D), memory (B, N, D), memory_valid (B, N) bool -> (B, Nq, D)."""
+    def forward(self, query: Tensor, memory: Memory) -> Tensor:
+        """query (B, Nq, D), memory segments of width D -> (B, Nq, D)."""
         b, nq, _ = query.shape
         q = self.q_proj(query).view(b, nq, -1, self.head_dim).transpose(1, 2)  # (B, H, Nq, dh)
-        # Zero the invalid tokens and pad to whole runs once for every rate group (padding is invalid).
-        pad = (-memory.shape[1]) % self.run_length
-        memory = F.pad(memory * memory_valid.unsqueeze(-1), (0, 0, 0, pad))
-        memory_valid = F.pad(memory_valid, (0, pad), value=False)
+        memory = aligned(memory, self.run_length)
         outputs, head = [], 0
         for (_, n_heads), down, kv_proj, conv in zip(
             self.rate_groups, self.downsample, self.kv_proj, self.value_conv, strict=True
         ):
-            tokens, valid = down(memory, memory_valid)
-            k, v = kv_proj(tokens).chunk(2, dim=-1)  # (B, Nr, h * dh)
+            # Merges and K/V projections on each segment's own rows (the shared instruction's once), then per sample.
+            kv, valid = [], []
+            for segment in memory:
+                tokens, segment_valid = down(segment.tokens, segment.valid)
+                kv.append(segment.per_sample(kv_proj(tokens)))
+                valid.append(segment.per_sample(segment_valid))
+            k, v = torch.cat(kv, dim=1).chunk(2, dim=-1)  # (B, Nr, h * dh)
+            valid = torch.cat(valid, dim=1)
             v = v * valid.unsqueeze(-1)
             v = v + conv(v.transpose(1, 2)).transpose(1, 2)
             split = (b, -1, n_heads, self.head_dim)
@@ -147,8 +156,9 @@ class CrossAttentionBlock(nn.Module):
         self.norm_ff = nn.LayerNorm(dim)
         self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
 
-    def forward(self, query: Tensor, memory: Tensor, memory_valid: Tensor) -> Tensor:
-        x = query + self.attention(self.norm_q(query), self.norm_m(memory), memory_valid)
+    def forward(self, query: Tensor, memory: Memory) -> Tensor:
+        normed = tuple(replace(segment, tokens=self.norm_m(segment.tokens)) for segment in memory)
+        x = query + self.attention(self.norm_q(query), normed)
         return x + self.ff(self.norm_ff(x))
 
 
@@ -162,6 +172,6 @@ class FeatureReuse(nn.Module):
         self.ln_mlp = LayerNormMLP(mllm_dim, dim)
         self.block = CrossAttentionBlock(dim, rates, dropout, merge_to_head_width)
 
-    def forward(self, mllm_embedding: Tensor, tokens: Tensor, tokens_valid: Tensor) -> Tensor:
-        """(B, Ne, D) embedding tokens, (B, N, D') M -> (B, Ne, D')."""
-        return self.block(self.ln_mlp(mllm_embedding), tokens, tokens_valid)
+    def forward(self, mllm_embedding: Tensor, memory: Memory) -> Tensor:
+        """(B, Ne, D) embedding tokens, M's segments of width D' -> (B, Ne, D')."""
+        return self.block(self.ln_mlp(mllm_embedding), memory)

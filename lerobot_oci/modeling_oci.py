@@ -8,6 +8,8 @@ The network (paper, "Overview of the Framework" and "Feature Reuse Mechanism"):
     F   = FeatureReuse(E_mllm, M), mean over its tokens     [use_feature_reuse] (B, D')
     a   = MLP3_ReLU(concat(R, F, state token))                               (B, chunk * action_dim)
 
+M is held as segments (`memory.py`), so that frames sharing an instruction merge its tokens once.
+
 The network sees tensors only: the MLLM embedding arrives in the batch as `observation.mllm_embedding`
 (put there by the preprocessor), so the policy knows no MLLM backend and no environment.
 """
@@ -41,6 +43,7 @@ from lerobot_oci.constants import OBS_GROUNDED_BOXES, OBS_MLLM_EMBEDDING
 from lerobot_oci.encoders import ImageEncoder, TextEncoder
 from lerobot_oci.episodes import start_rollout
 from lerobot_oci.feature_reuse import CrossAttentionBlock, FeatureReuse
+from lerobot_oci.memory import Memory, Segment, distinct_rows
 from lerobot_oci.mllm_override import offer_mllm_override
 
 ACTION_IS_PAD = "action_is_pad"
@@ -261,8 +264,8 @@ class OCIPolicy(PreTrainedPolicy):
                     f"mllm_embedding_dim={self.config.mllm_embedding_dim}"
                 )
 
-    def _tokens(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
-        """The multimodal sequence M, its validity mask and the state token."""
+    def _tokens(self, batch: dict[str, Tensor]) -> tuple[Memory, Tensor | None]:
+        """The multimodal sequence M as segments (the instruction's once per distinct text), and the state token."""
         images = torch.stack([batch[key] for key in self.camera_keys], dim=1)  # (B, V, 3, H, W)
         b, v = images.shape[:2]
         images = images.flatten(0, 1)
@@ -272,23 +275,27 @@ class OCIPolicy(PreTrainedPolicy):
         image_tokens = (image_tokens + self.image_pos_embed.unsqueeze(0) + self.view_embed.unsqueeze(0)).flatten(1, 2)
         # Image and state tokens are always present; only the text has padding.
         always = torch.ones(b, image_tokens.shape[1], dtype=torch.bool, device=image_tokens.device)
-        parts, valid = [image_tokens], [always]
+        memory = [Segment(image_tokens, always)]
         if self.text_encoder is not None:
             token_ids, text_mask = self._trim_text_padding(
                 batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
             )
-            parts.append(self.text_encoder(token_ids, text_mask) + self.text_type_embed)
-            valid.append(text_mask)
-        state_token = None
+            # Frames of one episode share its instruction: project and merge each distinct text once.
+            first, rows = distinct_rows(token_ids, text_mask)
+            text = self.text_encoder(token_ids[first], text_mask[first]) + self.text_type_embed
+            memory.append(Segment(text, text_mask[first], rows))
+        tail, tail_valid, state_token = [], [], None
         if self.state_proj is not None:
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
-            parts.append(state_token)
-            valid.append(always[:, :1])  # the state token: one more position that is never padding
+            tail.append(state_token)
+            tail_valid.append(always[:, :1])  # the state token: one more position that is never padding
         if self.box_tokens is not None:
             boxes, boxes_valid = self.box_tokens(batch[OBS_GROUNDED_BOXES].to(image_tokens.dtype))
-            parts.append(boxes)
-            valid.append(boxes_valid)
-        return torch.cat(parts, dim=1), torch.cat(valid, dim=1), state_token
+            tail.append(boxes)
+            tail_valid.append(boxes_valid)
+        if tail:
+            memory.append(Segment(torch.cat(tail, dim=1), torch.cat(tail_valid, dim=1)))
+        return tuple(memory), state_token
 
     def _trim_text_padding(self, token_ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Drop the tail of instruction tokens that is padding in every row, as far as that changes nothing.
@@ -311,13 +318,13 @@ class OCIPolicy(PreTrainedPolicy):
 
     def _predict(self, batch: dict[str, Tensor]) -> Tensor:
         self._check_batch(batch)
-        tokens, valid, state_token = self._tokens(batch)
-        b = tokens.shape[0]
-        features = [self.readout(self.readout_queries.expand(b, -1, -1), tokens, valid)]
+        memory, state_token = self._tokens(batch)
+        b = memory[0].tokens.shape[0]
+        features = [self.readout(self.readout_queries.expand(b, -1, -1), memory)]
         if self.feature_reuse is not None:
-            embedding = batch[OBS_MLLM_EMBEDDING].to(tokens.dtype)
+            embedding = batch[OBS_MLLM_EMBEDDING].to(memory[0].tokens.dtype)
             embedding = embedding.unsqueeze(1) if embedding.ndim == 2 else embedding
-            reused = self.feature_reuse(embedding, tokens, valid).mean(1, keepdim=True)
+            reused = self.feature_reuse(embedding, memory).mean(1, keepdim=True)
             if self.training and self.config.feature_reuse_dropout:
                 # Whole rows left out, not rescaled: at evaluation the head sees the feature as trained with it.
                 kept = torch.rand(b, 1, 1, device=reused.device) >= self.config.feature_reuse_dropout

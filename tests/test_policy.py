@@ -17,7 +17,7 @@ from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors
+from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors, modeling_oci
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
 from lerobot_oci.flags import FlagError
 from lerobot_oci.mllm import MLLMConfig
@@ -100,6 +100,40 @@ def test_an_action_does_not_depend_on_how_far_its_batch_pads_the_text(tiny_t5, m
     by_itself = policy.predict_action_chunk({**alone, OBS_MLLM_EMBEDDING: embedding})
     beside_the_long_row = policy.predict_action_chunk({**together, OBS_MLLM_EMBEDDING: embedding.repeat(2, 1, 1)})
     torch.testing.assert_close(beside_the_long_row[:1], by_itself, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("image_token_grid", [2, 3])
+def test_frames_sharing_an_instruction_get_the_actions_and_gradients_of_frames_each_with_its_own(
+    tiny_t5, image_token_grid, monkeypatch
+):
+    """Frames of one episode share its instruction, whose tokens the cross-attention merges once per distinct
+    text; that must compute what merging every frame's copy does. With a 3 x 3 grid (9 tokens per view) the
+    instruction starts off a run boundary and the memory goes flat: the same again."""
+    policy, preprocessor = _feature_reuse_policy(tiny_t5, image_token_grid=image_token_grid)
+    tasks = ["open the microwave", "turn on the light switch", "open the microwave", "open the microwave"]
+    batch = {
+        **preprocessor(raw_batch(batch_size=4, tasks=tasks)),
+        OBS_MLLM_EMBEDDING: torch.randn(4, 3, TINY_MLLM_WIDTH),
+    }
+    projected_rows = []
+    policy.text_encoder.proj.register_forward_hook(lambda module, args, out: projected_rows.append(len(args[0])))
+
+    def loss_and_gradients():
+        policy.zero_grad()
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        return loss, {name: p.grad.clone() for name, p in policy.named_parameters() if p.grad is not None}
+
+    shared_loss, shared_gradients = loss_and_gradients()
+    # The reference: every frame its own row of instruction tokens (no rows to gather), as if none shared one.
+    monkeypatch.setattr(modeling_oci, "distinct_rows", lambda ids, mask: (torch.arange(len(ids)), None))
+    own_loss, own_gradients = loss_and_gradients()
+
+    assert projected_rows == [2, 4], "two distinct instructions among four frames: two rows projected"
+    torch.testing.assert_close(shared_loss, own_loss, rtol=1e-5, atol=1e-6)
+    assert shared_gradients.keys() == own_gradients.keys()
+    for name, gradient in own_gradients.items():
+        torch.testing.assert_close(shared_gradients[name], gradient, rtol=1e-4, atol=1e-6, msg=name)
 
 
 def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
