@@ -34,26 +34,31 @@ class Segment:
 Memory = tuple[Segment, ...]
 
 
-def distinct_rows(*columns: Tensor) -> tuple[Tensor, Tensor]:
-    """(B, L) tensors read together -> the first sample holding each distinct row (U,), and each sample's
-    index into those (B,)."""
+def distinct_rows(*columns: Tensor) -> tuple[Tensor, Tensor | None]:
+    """(B, L) tensors read together -> the first sample holding each distinct row (U,), and each sample's index
+    into those (B,); where no two samples share a row, nothing is shared: every sample in order, and None."""
     rows = torch.cat([c.long() for c in columns], dim=1)
     _, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    if int(inverse.max()) + 1 == len(inverse):
+        return torch.arange(len(inverse), device=inverse.device), None
     # The first occurrence of each distinct row: the smallest sample index among those mapping to it.
     first = torch.full((int(inverse.max()) + 1,), len(inverse), dtype=torch.long, device=inverse.device)
     first.scatter_reduce_(0, inverse, torch.arange(len(inverse), device=inverse.device), reduce="amin")
     return first, inverse
 
 
-def flatten(memory: Memory) -> tuple[Tensor, Tensor]:
-    """The memory as one (B, N, D) sequence and its (B, N) validity."""
-    tokens = torch.cat([s.per_sample(s.tokens) for s in memory], dim=1)
-    return tokens, torch.cat([s.per_sample(s.valid) for s in memory], dim=1)
-
-
 def aligned(memory: Memory, run: int) -> Memory:
-    """The memory with its invalid tokens zeroed, every segment but the last filling whole runs of `run` tokens,
-    so that no merge straddles two segments; where one would, the memory as one flat segment."""
+    """The memory with its invalid tokens zeroed, every segment but the last filling whole runs of `run` tokens so
+    that no merge straddles two segments (where one would, every segment per sample), and consecutive per-sample
+    segments joined, each merge then one matrix product over them."""
     if any(s.tokens.shape[1] % run for s in memory[:-1]):
-        memory = (Segment(*flatten(memory)),)
-    return tuple(replace(s, tokens=s.tokens * s.valid.unsqueeze(-1)) for s in memory)
+        memory = tuple(Segment(s.per_sample(s.tokens), s.per_sample(s.valid)) for s in memory)
+    joined: list[Segment] = []
+    for segment in memory:
+        if joined and joined[-1].rows is None and segment.rows is None:
+            previous = joined.pop()
+            segment = Segment(
+                torch.cat([previous.tokens, segment.tokens], dim=1), torch.cat([previous.valid, segment.valid], dim=1)
+            )
+        joined.append(segment)
+    return tuple(replace(s, tokens=s.tokens * s.valid.unsqueeze(-1)) for s in joined)

@@ -20,6 +20,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot_oci import OCIConfig, OCIPolicy, make_oci_pre_post_processors, modeling_oci
 from lerobot_oci.constants import OBS_MLLM_EMBEDDING
 from lerobot_oci.flags import FlagError
+from lerobot_oci.memory import distinct_rows
 from lerobot_oci.mllm import MLLMConfig
 
 STATS = {
@@ -134,6 +135,17 @@ def test_frames_sharing_an_instruction_get_the_actions_and_gradients_of_frames_e
     assert shared_gradients.keys() == own_gradients.keys()
     for name, gradient in own_gradients.items():
         torch.testing.assert_close(shared_gradients[name], gradient, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_distinct_rows_point_each_sample_at_the_first_sample_holding_its_row():
+    ids = torch.tensor([[5, 6, 0], [7, 8, 9], [5, 6, 0], [5, 6, 0], [5, 6, 0]])
+    mask = torch.tensor([[1, 1, 0], [1, 1, 1], [1, 1, 0], [1, 1, 0], [1, 1, 1]])  # the last: same ids, longer mask
+    first, inverse = distinct_rows(ids, mask)
+    assert sorted(first.tolist()) == [0, 1, 4]
+    assert torch.equal(ids[first][inverse], ids) and torch.equal(mask[first][inverse], mask)
+    # No row shared: each sample keeps its own, in order, and there is no index to gather by.
+    first, inverse = distinct_rows(ids[[1, 0, 4]], mask[[1, 0, 4]])
+    assert first.tolist() == [0, 1, 2] and inverse is None
 
 
 def test_feature_reuse_reads_the_mllm_embedding(tiny_t5):
