@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lerobot_oci.memory import Memory, aligned
+from lerobot_oci.memory import Memory, in_runs
 
 
 class LayerNormMLP(nn.Module):
@@ -55,11 +55,8 @@ class TokenDownsampler(nn.Module):
         self.merge = nn.Sequential(nn.Linear(rate * dim, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, masked_tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        """(R, N, D) tokens already zeroed where invalid, (R, N) bool -> (R, ceil(N / r), out_dim) and which merged
-        tokens hold any valid one; a last, partial run is filled with invalid zeros."""
-        pad = (-masked_tokens.shape[1]) % self.rate
-        if pad:  # F.pad copies even when it adds nothing
-            masked_tokens, valid = F.pad(masked_tokens, (0, 0, 0, pad)), F.pad(valid, (0, pad), value=False)
+        """(R, N, D) tokens already zeroed where invalid, (R, N) bool, N a multiple of the rate ->
+        (R, N/r, out_dim) and which merged tokens hold any valid one."""
         r, n, d = masked_tokens.shape
         merged = self.merge(masked_tokens.reshape(r, n // self.rate, self.rate * d))
         return merged, valid.reshape(r, -1, self.rate).any(-1)
@@ -114,7 +111,8 @@ class MultiScaleCrossAttention(nn.Module):
         """query (B, Nq, D), memory segments of width D -> (B, Nq, D)."""
         b, nq, _ = query.shape
         q = self.q_proj(query).view(b, nq, -1, self.head_dim).transpose(1, 2)  # (B, H, Nq, dh)
-        memory = aligned(memory, self.run_length)
+        # Zero the invalid tokens and pad to whole runs once for every rate group (padding is invalid).
+        memory = in_runs(memory, self.run_length)
         outputs, head = [], 0
         for (_, n_heads), down, kv_proj, conv in zip(
             self.rate_groups, self.downsample, self.kv_proj, self.value_conv, strict=True

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -47,18 +48,22 @@ def distinct_rows(*columns: Tensor) -> tuple[Tensor, Tensor | None]:
     return first, inverse
 
 
-def aligned(memory: Memory, run: int) -> Memory:
-    """The memory with its invalid tokens zeroed, every segment but the last filling whole runs of `run` tokens so
-    that no merge straddles two segments (where one would, every segment per sample), and consecutive per-sample
-    segments joined, each merge then one matrix product over them."""
+def in_runs(memory: Memory, run: int) -> Memory:
+    """The memory with its invalid tokens zeroed, in segments of whole runs of `run` tokens so that no merge
+    straddles two (the last padded with invalid zeros; where an earlier one is not whole, every segment per
+    sample), consecutive per-sample segments joined: each merge is then one matrix product over them."""
     if any(s.tokens.shape[1] % run for s in memory[:-1]):
         memory = tuple(Segment(s.per_sample(s.tokens), s.per_sample(s.valid)) for s in memory)
+    zeroed = [replace(s, tokens=s.tokens * s.valid.unsqueeze(-1)) for s in memory]
+    last, pad = zeroed[-1], -sum(s.tokens.shape[1] for s in memory) % run  # the earlier segments are whole runs
+    if pad:
+        zeroed[-1] = replace(last, tokens=F.pad(last.tokens, (0, 0, 0, pad)), valid=F.pad(last.valid, (0, pad)))
     joined: list[Segment] = []
-    for segment in memory:
+    for segment in zeroed:
         if joined and joined[-1].rows is None and segment.rows is None:
             previous = joined.pop()
             segment = Segment(
                 torch.cat([previous.tokens, segment.tokens], dim=1), torch.cat([previous.valid, segment.valid], dim=1)
             )
         joined.append(segment)
-    return tuple(replace(s, tokens=s.tokens * s.valid.unsqueeze(-1)) for s in joined)
+    return tuple(joined)
