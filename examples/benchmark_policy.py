@@ -51,10 +51,10 @@ def _instructions(n: int) -> list[str]:
     """n distinct augmented instructions, round-robin over the five tasks: the first five at the boxes above (the
     fixed layout, where a task's boxes are the same in every episode), the rest with the task object's box moved
     by whole pixels of a 128 px frame, as episodes of the moved layout differ."""
-    texts = []
+    tasks, texts = list(TASKS.items()), []
     for i in range(n):
-        name, task = list(TASKS.items())[i % len(TASKS)]
-        shift = (i // len(TASKS)) / 128
+        name, task = tasks[i % len(tasks)]
+        shift = (i // len(tasks)) / 128
         box = tuple(min(1.0, c + shift) for c in OBJECT_BOXES[name])
         texts.append(AugmentedInstruction.from_boxes(task.instruction, {task.object_name: box}, ROBOT_BOX).to_text())
     return texts

@@ -39,11 +39,11 @@ def distinct_rows(*columns: Tensor) -> tuple[Tensor, Tensor | None]:
     """(B, L) tensors read together -> the first sample holding each distinct row (U,), and each sample's index
     into those (B,); where no two samples share a row, nothing is shared: every sample in order, and None."""
     rows = torch.cat([c.long() for c in columns], dim=1)
-    _, inverse = torch.unique(rows, dim=0, return_inverse=True)
-    if int(inverse.max()) + 1 == len(inverse):
+    distinct, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    if len(distinct) == len(inverse):
         return torch.arange(len(inverse), device=inverse.device), None
     # The first occurrence of each distinct row: the smallest sample index among those mapping to it.
-    first = torch.full((int(inverse.max()) + 1,), len(inverse), dtype=torch.long, device=inverse.device)
+    first = torch.full((len(distinct),), len(inverse), dtype=torch.long, device=inverse.device)
     first.scatter_reduce_(0, inverse, torch.arange(len(inverse), device=inverse.device), reduce="amin")
     return first, inverse
 

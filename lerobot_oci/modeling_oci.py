@@ -282,8 +282,9 @@ class OCIPolicy(PreTrainedPolicy):
             )
             # Frames of one episode share its instruction: project and merge each distinct text once.
             first, rows = distinct_rows(token_ids, text_mask)
-            text = self.text_encoder(token_ids[first], text_mask[first]) + self.text_type_embed
-            memory.append(Segment(text, text_mask[first], rows))
+            distinct_mask = text_mask[first]
+            text = self.text_encoder(token_ids[first], distinct_mask) + self.text_type_embed
+            memory.append(Segment(text, distinct_mask, rows))
         tail, tail_valid, state_token = [], [], None
         if self.state_proj is not None:
             state_token = self.state_proj(batch[OBS_STATE]).unsqueeze(1)
